@@ -1,0 +1,193 @@
+"""The ``cqi`` command.
+
+Every failure the user can fix (bad flags, bad hyperparameters, unknown environments, malformed
+policy files) is printed as one line on stderr with exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+
+import cqi
+from cqi.config import TrainConfig, add_arguments, cli_fields, flag, from_namespace
+from cqi.errors import PolicyFormatError
+from cqi.learners.base import TreeLearner
+from cqi.schedules import LinearSchedule
+
+LEARNERS: dict[str, type[TreeLearner]] = {"cqi": cqi.CQI}
+
+
+class UsageError(Exception):
+    """A mistake in how the command was called."""
+
+
+def make_env(env_id: str, max_episode_steps: int = 0) -> gym.Env:
+    kwargs: dict[str, Any] = {}
+    if max_episode_steps:
+        kwargs["max_episode_steps"] = max_episode_steps
+    try:
+        return gym.make(env_id, **kwargs)
+    except gym.error.Error as e:
+        raise UsageError(f"cannot make environment {env_id!r}: {e}") from None
+
+
+def learner_from_args(algo: str, args: argparse.Namespace, env: gym.Env, seed: int) -> TreeLearner:
+    if algo not in LEARNERS:
+        raise UsageError(f"--algo must be one of {sorted(LEARNERS)}, got {algo!r}")
+    cls = LEARNERS[algo]
+    own = {f.name for f in cli_fields(cls.config_class)}
+    for other_name, other in LEARNERS.items():
+        for f in cli_fields(other.config_class):
+            if f.name not in own and getattr(args, f.name, None) is not None:
+                raise UsageError(f"{flag(f.name)} is a {other_name} setting; it does not apply to --algo {algo}")
+    config = from_namespace(cls.config_class, args)
+    return cls(env.observation_space, env.action_space, seed=seed, **dataclasses.asdict(config))
+
+
+def finite_or_none(x: float | None) -> float | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else x
+
+
+def describe(result: cqi.Evaluation) -> str:
+    if result.n_episodes == 0:
+        return f"no episode ended in {result.steps} evaluation steps"
+    text = (
+        f"mean reward {result.mean_episode_reward:.2f}, median {result.median_episode_reward:.2f} "
+        f"over {result.n_episodes} episodes"
+    )
+    if result.success_rate is not None:
+        text += f", success {100 * result.success_rate:.1f}%"
+    return text
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    run = from_namespace(TrainConfig, args)
+    env = make_env(run.env, run.max_episode_steps)
+    agent = learner_from_args(run.algo, args, env, run.seed)
+    schedule = LinearSchedule(run.epsilon_start, run.epsilon_end, run.epsilon_duration)
+    out = Path(run.out)
+    out.mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    agent.learn(env, run.steps, epsilon=schedule, progress_bar=args.progress)
+    trained = time.perf_counter()
+    policy = agent.policy
+    result = cqi.evaluate(
+        policy,
+        make_env(run.env, run.max_episode_steps),
+        steps=run.eval_steps,
+        epsilon=run.eval_epsilon,
+        seed=run.seed,
+    )
+    finished = time.perf_counter()
+    cqi.save_policy(policy, out / "policy.json")
+    metrics = {
+        **{k: finite_or_none(v) for k, v in result.to_dict().items() if k not in ("steps", "epsilon")},
+        "train_steps": run.steps,
+        "eval_steps": run.eval_steps,
+        "eval_epsilon": run.eval_epsilon,
+        "seconds": finished - started,
+        "train_seconds": trained - started,
+        "eval_seconds": finished - trained,
+        "config": {
+            "run": dataclasses.asdict(run),
+            "learner": agent.get_params(),
+            "cqi_version": cqi.__version__,
+        },
+    }
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n", encoding="utf-8")
+    print(policy.to_text(), end="")
+    print(
+        f"{run.algo} on {run.env}: {policy.n_nodes} nodes after {run.steps} steps ({trained - started:.1f} s); "
+        f"evaluation at epsilon {run.eval_epsilon}: {describe(result)}"
+    )
+    print(f"wrote {out / 'policy.json'} and {out / 'metrics.json'}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    policy = cqi.load_policy(args.policy)
+    env = make_env(args.env, args.max_episode_steps)
+    result = cqi.evaluate(policy, env, steps=args.steps, epsilon=args.epsilon, seed=args.seed)
+    if args.json:
+        print(json.dumps({k: finite_or_none(v) for k, v in result.to_dict().items()}))
+    else:
+        print(f"{args.policy} on {args.env}, {policy.n_nodes} nodes, epsilon {args.epsilon}: {describe(result)}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="cqi", description="Interpretable decision-tree policies by reinforcement learning."
+    )
+    parser.add_argument("--version", action="version", version=f"cqi {cqi.__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    train = sub.add_parser(
+        "train",
+        help="train a learner, evaluate it, save the policy",
+        description="Train a learner, evaluate it, save policy.json and metrics.json.",
+    )
+    add_arguments(train, TrainConfig)
+    hyper = train.add_argument_group("learner hyperparameters (defaults: the learner's)")
+    seen: set[str] = set(f.name for f in cli_fields(TrainConfig))
+    for cls in LEARNERS.values():
+        add_arguments(hyper, cls.config_class, defaults=False, skip=seen)
+        seen |= {f.name for f in cli_fields(cls.config_class)}
+    train.add_argument(
+        "--progress",
+        action=argparse.BooleanOptionalAction,
+        default=sys.stderr.isatty(),
+        help="show a progress bar",
+    )
+    train.set_defaults(run=cmd_train)
+
+    ev = sub.add_parser(
+        "eval",
+        help="evaluate a saved policy",
+        description="Evaluate a saved policy without learning.",
+    )
+    ev.add_argument("policy", help="policy file (JSON)")
+    ev.add_argument(
+        "--env",
+        default=TrainConfig.env,
+        help=f"Gymnasium environment id (default: {TrainConfig.env})",
+    )
+    ev.add_argument("--steps", type=int, default=50_000, help="evaluation steps (default: 50000)")
+    ev.add_argument("--epsilon", type=float, default=0.05, help="exploration rate (default: 0.05)")
+    ev.add_argument("--seed", type=int, default=0, help="seed of the resets and exploration (default: 0)")
+    ev.add_argument(
+        "--max-episode-steps",
+        type=int,
+        default=0,
+        help="cut episodes after this many steps (0: none added)",
+    )
+    ev.add_argument("--json", action="store_true", help="print the result as JSON")
+    ev.set_defaults(run=cmd_eval)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.run(args))
+    except (UsageError, PolicyFormatError, ValueError, OSError) as e:
+        print(f"cqi: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("cqi: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,117 @@
+"""Run configuration as dataclasses whose field docstrings are the CLI help and the saved record.
+
+A field is documented by the string literal right after it (as in CleanRL); :func:`field_docs`
+reads those from the source, :func:`add_arguments` turns the fields into ``--flags``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import dataclasses
+import inspect
+import itertools
+import textwrap
+from dataclasses import dataclass
+from functools import cache
+from typing import Any
+
+
+@cache
+def field_docs(cls: type) -> dict[str, str]:
+    """``{field: docstring}`` from the string literals that follow each field in ``cls``."""
+    try:
+        tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    except (OSError, TypeError):  # no source available (frozen app): no help texts
+        return {}
+    body = tree.body[0].body  # type: ignore[attr-defined]
+    docs: dict[str, str] = {}
+    for node, after in itertools.pairwise(body):
+        if (
+            isinstance(node, ast.AnnAssign)
+            and isinstance(node.target, ast.Name)
+            and isinstance(after, ast.Expr)
+            and isinstance(after.value, ast.Constant)
+            and isinstance(after.value.value, str)
+        ):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+SCALARS = {"float": float, "int": int, "str": str, "bool": bool}
+
+
+def type_name(f: dataclasses.Field[Any]) -> str:
+    return f.type if isinstance(f.type, str) else getattr(f.type, "__name__", "")
+
+
+def cli_fields(cls: type) -> list[dataclasses.Field[Any]]:
+    """The fields of ``cls`` that take a single scalar value (the others stay API-only)."""
+    return [f for f in dataclasses.fields(cls) if type_name(f) in SCALARS]
+
+
+def flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def add_arguments(
+    parser: argparse.ArgumentParser,
+    cls: type,
+    *,
+    defaults: bool = True,
+    skip: set[str] = frozenset(),
+) -> None:
+    """One ``--flag`` per scalar field of ``cls``; with ``defaults=False`` unset flags are None."""
+    docs = field_docs(cls)
+    for f in cli_fields(cls):
+        if f.name in skip:
+            continue
+        kind = SCALARS[type_name(f)]
+        default = f.default if defaults else None
+        shown = f" (default: {f.default})" if f.default is not dataclasses.MISSING else ""
+        help_text = docs.get(f.name, "") + shown
+        if kind is bool:
+            parser.add_argument(flag(f.name), action=argparse.BooleanOptionalAction, default=default, help=help_text)
+        else:
+            parser.add_argument(
+                flag(f.name),
+                type=kind,
+                default=default,
+                metavar=kind.__name__.upper(),
+                help=help_text,
+            )
+
+
+def from_namespace(cls: type, args: argparse.Namespace, **overrides: Any) -> Any:
+    """Build ``cls`` from parsed flags (flags left unset keep the field defaults)."""
+    values = {f.name: getattr(args, f.name) for f in cli_fields(cls) if getattr(args, f.name, None) is not None}
+    values.update(overrides)
+    return cls(**values)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """What ``cqi train`` does, apart from the learner's hyperparameters."""
+
+    env: str = "CartPole-v1"
+    """Gymnasium environment id"""
+    algo: str = "cqi"
+    """learner: cqi or pyeatt"""
+    steps: int = 500_000
+    """training steps"""
+    epsilon_start: float = 1.0
+    """exploration rate at the first training step"""
+    epsilon_end: float = 0.05
+    """exploration rate after the linear decay"""
+    epsilon_duration: int = 100_000
+    """steps over which exploration decays linearly from start to end"""
+    eval_steps: int = 50_000
+    """evaluation steps after training (no learning)"""
+    eval_epsilon: float = 0.05
+    """exploration rate during evaluation"""
+    seed: int = 0
+    """seed of the learner, of its environment resets and of the evaluation"""
+    max_episode_steps: int = 0
+    """cut episodes after this many steps (0: the environment's own limit)"""
+    out: str = "run"
+    """directory for policy.json, metrics.json and pictures"""

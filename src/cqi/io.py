@@ -1,0 +1,160 @@
+"""Versioned, validated, pickle-free reading and writing of policies.
+
+A policy file is the JSON of ``TreePolicy.to_dict()``. Loading checks the format name and version,
+every type, every id and the tree structure, and raises :class:`cqi.PolicyFormatError` naming the
+first problem; nothing in a file is ever executed or unpickled.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cqi.errors import PolicyFormatError
+from cqi.policy import FORMAT, VERSION, TreePolicy
+
+BRANCH_KEYS = {"id", "feature", "threshold", "left", "right"}
+LEAF_KEYS = {"id", "q"}
+OPTIONAL_KEYS = {"visits", "action"}
+MAX_NODES_IN_FILE = 10_000_000
+
+
+def _int(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise PolicyFormatError(f"{where} must be an integer, got {value!r:.60}")
+    return value
+
+
+def _float(value: Any, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise PolicyFormatError(f"{where} must be a number, got {value!r:.60}")
+    out = float(value)
+    if not math.isfinite(out):
+        raise PolicyFormatError(f"{where} must be finite, got {value!r}")
+    return out
+
+
+def _names(data: dict[str, Any], key: str) -> list[str]:
+    names = data.get(key)
+    if not isinstance(names, list) or not names or not all(isinstance(s, str) for s in names):
+        raise PolicyFormatError(f'"{key}" must be a non-empty list of strings')
+    return names
+
+
+def check_header(data: Any, fmt: str, version: int) -> dict[str, Any]:
+    if not isinstance(data, dict):
+        raise PolicyFormatError(f"expected a JSON object, got {type(data).__name__}")
+    if data.get("format") != fmt:
+        raise PolicyFormatError(f'"format" must be "{fmt}", got {data.get("format")!r:.60}')
+    got = data.get("version")
+    if isinstance(got, bool) or got != version:
+        raise PolicyFormatError(f'unsupported "version" {got!r:.60}; this cqi reads version {version}')
+    return data
+
+
+def policy_from_dict(data: Any) -> TreePolicy:
+    """Build a TreePolicy from ``to_dict()`` output, validating everything."""
+    check_header(data, FORMAT, VERSION)
+    extra = set(data) - {"format", "version", "feature_names", "action_names", "nodes", "metadata"}
+    if extra:
+        raise PolicyFormatError(f"unknown top-level keys {sorted(extra)}")
+    metadata = data.get("metadata", {})
+    if not isinstance(metadata, dict):
+        raise PolicyFormatError('"metadata" must be an object')
+    feature_names = _names(data, "feature_names")
+    action_names = _names(data, "action_names")
+    nodes = data.get("nodes")
+    if not isinstance(nodes, list) or not nodes:
+        raise PolicyFormatError('"nodes" must be a non-empty list')
+    n = len(nodes)
+    if n > MAX_NODES_IN_FILE:
+        raise PolicyFormatError(f"{n} nodes is more than the {MAX_NODES_IN_FILE} this reader accepts")
+    n_actions = len(action_names)
+    feature = np.full(n, -1, dtype=np.int64)
+    threshold = np.zeros(n)
+    left = np.full(n, -1, dtype=np.int64)
+    right = np.full(n, -1, dtype=np.int64)
+    q = np.zeros((n, n_actions))
+    action = np.full(n, -1, dtype=np.int64)
+    visits = np.full(n, np.nan)
+    seen = np.zeros(n, dtype=bool)
+    for position, node in enumerate(nodes):
+        where = f"nodes[{position}]"
+        if not isinstance(node, dict):
+            raise PolicyFormatError(f"{where} must be an object")
+        i = _int(node.get("id"), f"{where}.id")
+        if not 0 <= i < n or seen[i]:
+            raise PolicyFormatError(f"{where}.id {i} is out of range or repeated (ids are 0..{n - 1})")
+        seen[i] = True
+        keys = set(node)
+        if "feature" in node:
+            if not keys >= BRANCH_KEYS or keys - BRANCH_KEYS - {"visits"}:
+                raise PolicyFormatError(f"{where}: a branch has exactly keys {sorted(BRANCH_KEYS)} (+ visits)")
+            f = _int(node["feature"], f"{where}.feature")
+            if not 0 <= f < len(feature_names):
+                raise PolicyFormatError(f"{where}.feature {f} out of range for {len(feature_names)} features")
+            feature[i] = f
+            threshold[i] = _float(node["threshold"], f"{where}.threshold")
+            for side, arr in (("left", left), ("right", right)):
+                child = _int(node[side], f"{where}.{side}")
+                if not 0 <= child < n:
+                    raise PolicyFormatError(f"{where}.{side} {child} is not a node id (0..{n - 1})")
+                arr[i] = child
+        else:
+            if not keys >= LEAF_KEYS or keys - LEAF_KEYS - OPTIONAL_KEYS:
+                raise PolicyFormatError(f"{where}: a leaf has keys {sorted(LEAF_KEYS)} (+ action, visits)")
+            values = node["q"]
+            if not isinstance(values, list) or len(values) != n_actions:
+                raise PolicyFormatError(f"{where}.q must be a list of {n_actions} numbers (one per action)")
+            q[i] = [_float(v, f"{where}.q") for v in values]
+            if "action" in node:
+                a = _int(node["action"], f"{where}.action")
+                if not 0 <= a < n_actions:
+                    raise PolicyFormatError(f"{where}.action {a} not in [0, {n_actions})")
+                action[i] = a
+            else:
+                action[i] = int(np.argmax(q[i]))
+        if "visits" in node:
+            visits[i] = _float(node["visits"], f"{where}.visits")
+    return TreePolicy(
+        feature,
+        threshold,
+        left,
+        right,
+        q,
+        action=action,
+        visits=visits,
+        feature_names=feature_names,
+        action_names=action_names,
+        metadata=metadata,
+    )
+
+
+def read_json(path: str | os.PathLike[str]) -> Any:
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except OSError as e:
+        raise PolicyFormatError(f"cannot read {path}: {e.strerror or e}") from None
+    except UnicodeDecodeError:
+        raise PolicyFormatError(f"{path} is not UTF-8 text") from None
+    try:
+        return json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as e:
+        raise PolicyFormatError(f"{path} is not valid JSON: {str(e)[:120]}") from None
+
+
+def save_policy(policy: TreePolicy, path: str | os.PathLike[str]) -> Path:
+    """Write a policy as JSON (``format`` ``cqi.tree``, ``version`` 1)."""
+    out = Path(path)
+    out.write_text(json.dumps(policy.to_dict(), indent=1) + "\n", encoding="utf-8")
+    return out
+
+
+def load_policy(path: str | os.PathLike[str]) -> TreePolicy:
+    """Read and validate a policy file; raises ``PolicyFormatError`` on anything malformed."""
+    return policy_from_dict(read_json(path))

@@ -1,0 +1,1 @@
+"""Tree learners: CQI and, sharing its tree and loops, the Pyeatt Method."""

@@ -1,0 +1,367 @@
+"""What every tree learner shares: spaces, seeding, acting, predicting, training, freezing.
+
+A subclass builds the two state buffers (see :mod:`cqi.tree`) and says how to describe its
+configuration; everything else, including the training loops, is common.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import gymnasium as gym
+import numpy as np
+
+from cqi.learners import kernels
+from cqi.policy import TreePolicy, leaves_of
+from cqi.tree import (
+    BAD_ACTION,
+    BAD_ALGORITHM,
+    BAD_OBSERVATION,
+    BAD_REWARD,
+    I_N_NODES,
+    I_STEPS,
+    NO_SPLIT,
+    tree_views,
+)
+
+if TYPE_CHECKING:
+    from cqi.schedules import Schedule
+
+UNIFORM_BLOCK = 256  # act() takes its uniforms from the generator this many at a time
+UNBOUNDED = 1e30  # a space bound at least this large (float32 max is 3.4e38) means "no bound"
+
+
+def check_spaces(observation_space: Any, action_space: Any) -> tuple[gym.spaces.Box, gym.spaces.Discrete]:
+    if not isinstance(observation_space, gym.spaces.Box):
+        raise ValueError(
+            f"observation_space must be a gymnasium.spaces.Box, got {type(observation_space).__name__}; "
+            "tree learners split on real-valued features (wrap the env to give a Box)"
+        )
+    if len(observation_space.shape) != 1:
+        raise ValueError(
+            f"observation_space must be 1-D, got shape {observation_space.shape}; "
+            "wrap the env in gymnasium.wrappers.FlattenObservation"
+        )
+    if not isinstance(action_space, gym.spaces.Discrete):
+        raise ValueError(
+            f"action_space must be a gymnasium.spaces.Discrete, got {type(action_space).__name__}; "
+            "discretise continuous actions with a gymnasium.ActionWrapper"
+        )
+    if int(action_space.start) != 0:
+        raise ValueError(
+            f"action_space must start at 0, got Discrete(start={int(action_space.start)}); "
+            "wrap the env in a gymnasium.ActionWrapper that adds the offset"
+        )
+    if int(action_space.n) >= kernels.SPLIT_FLAG:
+        raise ValueError(f"at most {kernels.SPLIT_FLAG - 1} actions are supported, got {int(action_space.n)}")
+    return observation_space, action_space
+
+
+def root_box(
+    space: gym.spaces.Box, feature_bounds: Sequence[tuple[float, float] | None] | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The root's box, and a mask of the features with a side that must come from data.
+
+    A feature's bounds are the user's ``feature_bounds[f]`` when given, else the space's. A space
+    bound that is infinite or at least 1e30 in size (float32's maximum, 3.4e38, is what many
+    environments use to mean "unbounded") is replaced by the most extreme value seen during the
+    learner's warm-up: the feature is *pending* until then, and has no candidate splits.
+    """
+    low = np.asarray(space.low, dtype=np.float64).copy()
+    high = np.asarray(space.high, dtype=np.float64).copy()
+    n = len(low)
+    given = np.zeros(n, dtype=bool)
+    if feature_bounds is not None:
+        if len(feature_bounds) != n:
+            raise ValueError(f"feature_bounds has {len(feature_bounds)} entries for {n} features")
+        for f, bounds in enumerate(feature_bounds):
+            if bounds is None:
+                continue
+            lo, hi = (float(b) for b in bounds)
+            if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+                raise ValueError(f"feature_bounds[{f}] = {tuple(bounds)!r} must be finite with low < high")
+            low[f], high[f] = lo, hi
+            given[f] = True
+    open_low = ~given & ~(np.isfinite(low) & (np.abs(low) < UNBOUNDED))
+    open_high = ~given & ~(np.isfinite(high) & (np.abs(high) < UNBOUNDED))
+    low[open_low] = -np.inf
+    high[open_high] = np.inf
+    return low, high, open_low | open_high
+
+
+def _check(name: str, value: Any, ok: bool, want: str) -> None:
+    if not ok:
+        raise ValueError(f"{name} must be {want}, got {value!r}")
+
+
+def check_real(
+    name: str,
+    value: Any,
+    low: float,
+    high: float,
+    *,
+    low_open: bool = False,
+    high_open: bool = False,
+) -> float:
+    is_real = isinstance(value, (int, float, np.floating, np.integer)) and not isinstance(value, bool)
+    v = float(value) if is_real else float("nan")
+    ok = is_real and np.isfinite(v) and (v > low if low_open else v >= low) and (v < high if high_open else v <= high)
+    want = f"a number in {'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}"
+    _check(name, value, ok, want)
+    return v
+
+
+def check_int(name: str, value: Any, low: int) -> int:
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value >= low
+    _check(name, value, ok, f"an integer >= {low}")
+    return int(value)
+
+
+def check_seed(seed: Any) -> int | None:
+    if seed is None:
+        return None
+    return check_int("seed", seed, 0)
+
+
+def names_for(kind: str, names: Sequence[str] | None, n: int, prefix: str) -> list[str]:
+    if names is None:
+        return [f"{prefix}{i}" for i in range(n)]
+    names = [str(s) for s in names]
+    if len(names) != n:
+        raise ValueError(f"{kind} has {len(names)} names for {n} {kind.split('_')[0]}s")
+    return names
+
+
+def env_names(env: gym.Env, attribute: str) -> list[str] | None:
+    try:
+        names = env.get_wrapper_attr(attribute)
+    except AttributeError:
+        return None
+    return list(names) if names is not None else None
+
+
+class TreeLearner:
+    """Base of the tree learners; see :class:`cqi.CQI` for the public API."""
+
+    algorithm: ClassVar[str]
+    config_class: ClassVar[type]
+
+    def __init__(
+        self,
+        observation_space: gym.spaces.Box,
+        action_space: gym.spaces.Discrete,
+        config: Any,
+        seed: int | None,
+        feature_names: Sequence[str] | None,
+        action_names: Sequence[str] | None,
+    ) -> None:
+        self.observation_space, self.action_space = check_spaces(observation_space, action_space)
+        self.config = config
+        self.seed = check_seed(seed)
+        self.n_features = int(self.observation_space.shape[0])
+        self.n_actions = int(self.action_space.n)
+        self.feature_names = names_for("feature_names", feature_names, self.n_features, "x")
+        self.action_names = names_for("action_names", action_names, self.n_actions, "a")
+        self._named = feature_names is not None, action_names is not None
+        explore_seed, env_seed = np.random.SeedSequence(self.seed).spawn(2)
+        self._rng = np.random.Generator(np.random.PCG64(explore_seed))
+        self._env_seeds = np.random.Generator(np.random.PCG64(env_seed))
+        self._uniforms: list[float] = []  # act()'s draws, taken from _rng in blocks
+        self._next_uniform = 0
+        self._fb, self._ib = self._build_buffers()
+
+    def _build_buffers(self) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    # -- state ------------------------------------------------------------------------------
+    @property
+    def n_nodes(self) -> int:
+        """Number of nodes (branches and leaves) in the tree."""
+        return int(self._ib[I_N_NODES])
+
+    @property
+    def num_timesteps(self) -> int:
+        """Transitions observed so far."""
+        return int(self._ib[I_STEPS])
+
+    def get_params(self) -> dict[str, Any]:
+        """The hyperparameters and seed, as given (JSON-ready)."""
+        return {"algorithm": self.algorithm, **dataclasses.asdict(self.config), "seed": self.seed}
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(n_nodes={self.n_nodes}, num_timesteps={self.num_timesteps})"
+
+    # -- acting -----------------------------------------------------------------------------
+    def _obs(self, obs: Any) -> np.ndarray:
+        """A 1-D float array (values and length are checked by the kernels)."""
+        try:
+            x = np.asarray(obs, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"observation {obs!r:.80} is not an array of numbers") from None
+        if x.shape != (self.n_features,):
+            raise ValueError(f"observation has shape {x.shape}; expected ({self.n_features},)")
+        return x
+
+    def act(self, obs: np.ndarray, epsilon: float) -> int:
+        """Epsilon-greedy action on the leaf's Q values, from the learner's own generator."""
+        if type(obs) is not np.ndarray or obs.ndim != 1 or obs.dtype.kind != "f":
+            obs = self._obs(obs)
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
+        if self._next_uniform == len(self._uniforms):
+            self._uniforms = self._rng.random(UNIFORM_BLOCK).tolist()
+            self._next_uniform = 0
+        u = self._uniforms[self._next_uniform]
+        self._next_uniform += 1
+        a = kernels.checked_act(self._fb, self._ib, obs, epsilon, u)
+        if a < 0:
+            raise self._transition_error(a, obs, None, None, obs)
+        return a
+
+    def predict(
+        self,
+        observation: np.ndarray,
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, None]:
+        """Greedy actions for one observation or a batch (Stable-Baselines3's ``predict``).
+
+        ``deterministic=False`` returns ``act(obs, 0.05)`` for each observation.
+        """
+        obs = np.asarray(observation, dtype=np.float64)
+        single = obs.ndim == 1
+        batch = np.ascontiguousarray(obs[None, :] if single else obs)
+        if batch.ndim != 2 or batch.shape[1] != self.n_features:
+            raise ValueError(
+                f"observation has shape {obs.shape}; expected ({self.n_features},) or (n, {self.n_features})"
+            )
+        if deterministic:
+            if not np.isfinite(batch).all():
+                raise ValueError("observation contains NaN or infinity")
+            t = tree_views(self._fb, self._ib)
+            leaves = leaves_of(t.feature, t.threshold, t.children_left, t.children_right, batch)
+            actions = np.argmax(t.q[leaves], axis=1).astype(np.int64)  # ties: lowest index
+        else:
+            actions = np.array([self.act(x, 0.05) for x in batch], dtype=np.int64)
+        return (actions[0] if single else actions), None
+
+    # -- learning ---------------------------------------------------------------------------
+    def observe(
+        self,
+        obs: np.ndarray,
+        action: int,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        truncated: bool = False,
+    ) -> bool:
+        """One step of the algorithm on a transition; True when it split a leaf.
+
+        ``terminated`` stops bootstrapping; ``truncated`` does not (the episode was cut, the
+        state still has a future).
+        """
+        if type(obs) is not np.ndarray or obs.ndim != 1 or obs.dtype.kind != "f":
+            obs = self._obs(obs)
+        if type(next_obs) is not np.ndarray or next_obs.ndim != 1 or next_obs.dtype.kind != "f":
+            next_obs = self._obs(next_obs)
+        a = int(action)
+        if a != action:
+            raise ValueError(f"action must be an integer, got {action!r}")
+        status = kernels.observe(self._fb, self._ib, obs, a, float(reward), next_obs, bool(terminated))
+        if status < NO_SPLIT:
+            raise self._transition_error(status, obs, action, reward, next_obs)
+        return bool(status != NO_SPLIT)
+
+    def _transition_error(self, status: int, obs: Any, action: Any, reward: Any, next_obs: Any) -> ValueError:
+        if status == BAD_OBSERVATION:
+            return ValueError(
+                f"bad observation {np.asarray(next_obs)!r} (or the one before it): it must have "
+                f"{self.n_features} values, none of them NaN or infinity; check the environment"
+            )
+        if status == BAD_ACTION:
+            return ValueError(f"action {action!r} is not in [0, {self.n_actions})")
+        if status == BAD_REWARD:
+            return ValueError(f"reward {reward!r} is not finite; check the environment")
+        if status == BAD_ALGORITHM:
+            return ValueError("the learner's buffers name no known algorithm")
+        return ValueError(f"learning step failed with code {status}")
+
+    def learn(
+        self,
+        env: gym.Env,
+        total_timesteps: int,
+        *,
+        epsilon: Schedule | float | Any = None,
+        callback: Any = None,
+        progress_bar: bool = False,
+    ) -> TreeLearner:
+        """Train on ``env`` for ``total_timesteps`` steps; returns ``self``.
+
+        ``epsilon``: a schedule of the global step count (default: the paper's,
+        ``LinearSchedule(1.0, 0.05, 100_000)``), a constant, or ``f(step)``. Each call starts a
+        new episode, the first reset seeded from the learner's seed. On RobotNav (possibly
+        wrapped in ``TimeLimit``/``OrderEnforcing``/``PassiveEnvChecker``) the whole loop runs in
+        compiled code, with exactly the result of the generic loop.
+        """
+        from cqi.training import train
+
+        train(
+            self,
+            env,
+            total_timesteps,
+            epsilon=epsilon,
+            callback=callback,
+            progress_bar=progress_bar,
+        )
+        return self
+
+    def _next_env_seed(self) -> int:
+        return int(self._env_seeds.integers(0, 2**31 - 1))
+
+    def _adopt_names(self, env: gym.Env) -> None:
+        """Take feature and action names from the environment when none were given."""
+        if not self._named[0] and (names := env_names(env, "feature_names")) and len(names) == self.n_features:
+            self.feature_names = names
+        if not self._named[1] and (names := env_names(env, "action_names")) and len(names) == self.n_actions:
+            self.action_names = names
+
+    # -- freezing ---------------------------------------------------------------------------
+    @property
+    def policy(self) -> TreePolicy:
+        """A frozen copy of the current tree (later learning does not change it)."""
+        return self._freeze(self.n_nodes, collapse=-1)
+
+    def policy_before_last_split(self) -> TreePolicy:
+        """The tree as it stood just before its most recent split (a copy)."""
+        n = self.n_nodes
+        if n < 3:
+            raise ValueError("the tree has not split yet")
+        t = tree_views(self._fb, self._ib)
+        return self._freeze(n - 2, collapse=int(t.parent[n - 1]))
+
+    def _freeze(self, n: int, collapse: int) -> TreePolicy:
+        t = tree_views(self._fb, self._ib)
+        feature = t.feature[:n].copy()
+        threshold = t.threshold[:n].copy()
+        left = t.children_left[:n].copy()
+        right = t.children_right[:n].copy()
+        if collapse >= 0:
+            feature[collapse] = left[collapse] = right[collapse] = -1
+            threshold[collapse] = 0.0
+        q = np.array(t.q[:n])
+        action = np.where(feature < 0, np.argmax(q, axis=1), -1)
+        return TreePolicy(
+            feature,
+            threshold,
+            left,
+            right,
+            q,
+            action=action,
+            visits=t.visits[:n].copy(),
+            feature_names=self.feature_names,
+            action_names=self.action_names,
+            metadata={"algorithm": self.algorithm, "num_timesteps": self.num_timesteps},
+        )

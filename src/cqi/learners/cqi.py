@@ -1,0 +1,165 @@
+"""Conservative Q-Improvement (Roth, Topin, Jamshidi, Veloso 2019): the CQI learner."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+
+from cqi.learners.base import TreeLearner, check_int, check_real, root_box
+from cqi.learners.cqi_kernels import (
+    ALGO_CQI,
+    F_SPLIT_DECAY,
+    F_SPLIT_MAX,
+    F_SPLIT_THRESHOLD,
+    F_VISIT_DECAY,
+    I_NUM_SPLITS,
+    I_SPLIT_GAIN,
+    I_WARMUP_LEFT,
+    SPLIT_GAINS,
+    cqi_views,
+    reset_candidates,
+    section_sizes,
+)
+from cqi.tree import allocate, tree_views
+
+MAX_BUFFER_BYTES = 4 * 2**30
+
+
+@dataclass(frozen=True)
+class CQIConfig:
+    """Hyperparameters of CQI (DESIGN section 3); the paper's names are in brackets."""
+
+    gamma: float = 0.8
+    """discount factor"""
+    alpha: float = 0.01
+    """learning rate of the leaves' and the candidate splits' Q values"""
+    visit_decay: float = 0.999
+    """[d] decay of the visit frequencies"""
+    split_threshold_max: float = 10.0
+    """[H_S] split threshold right after a split: a split needs a gain above the threshold"""
+    split_threshold_decay: float = 0.9999
+    """[D] factor by which the split threshold shrinks at every step without a split"""
+    num_splits: int = 3
+    """[numSplits] candidate split values per feature in each leaf"""
+    q_init: float = 0.0
+    """[Q_init] initial Q value of every action"""
+    split_gain: str = "policy"
+    """gain of a split: 'policy' (authors' code), 'leaf', or 'paper' (Algorithm 6 as printed)"""
+    max_nodes: int = 1023
+    """capacity of the tree: no split once it has this many nodes"""
+    bounds_warmup_steps: int = 1000
+    """steps whose observations give the range of features the observation space leaves unbounded"""
+    feature_bounds: tuple[tuple[float, float] | None, ...] | None = None
+    """(low, high) per feature to use instead of the observation space's bounds (None: the space's)"""
+
+    def __post_init__(self) -> None:
+        check_real("gamma", self.gamma, 0.0, 1.0)
+        check_real("alpha", self.alpha, 0.0, 1.0, low_open=True)
+        check_real("visit_decay", self.visit_decay, 0.0, 1.0, low_open=True, high_open=True)
+        check_real("split_threshold_max", self.split_threshold_max, 0.0, np.inf, high_open=True)
+        check_real("split_threshold_decay", self.split_threshold_decay, 0.0, 1.0, low_open=True)
+        check_int("num_splits", self.num_splits, 1)
+        check_real("q_init", self.q_init, -np.inf, np.inf, low_open=True, high_open=True)
+        if self.split_gain not in SPLIT_GAINS:
+            raise ValueError(f"split_gain must be one of {sorted(SPLIT_GAINS)}, got {self.split_gain!r}")
+        check_int("max_nodes", self.max_nodes, 1)
+        check_int("bounds_warmup_steps", self.bounds_warmup_steps, 0)
+        if self.feature_bounds is not None:
+            bounds = tuple(None if b is None else tuple(float(v) for v in b) for b in self.feature_bounds)
+            object.__setattr__(self, "feature_bounds", bounds)
+
+
+class CQI(TreeLearner):
+    """Conservative Q-Improvement: Q-learning over a decision tree that splits a leaf only when
+    the split would improve the policy by more than a decaying threshold.
+
+    Every hyperparameter is documented on :class:`CQIConfig`. Observation features that the
+    space leaves unbounded get their range from the first ``bounds_warmup_steps`` observations
+    (no split happens before that); ``feature_bounds`` gives bounds explicitly instead.
+    """
+
+    algorithm = "cqi"
+    config_class = CQIConfig
+
+    def __init__(
+        self,
+        observation_space: gym.spaces.Box,
+        action_space: gym.spaces.Discrete,
+        *,
+        gamma: float = 0.8,
+        alpha: float = 0.01,
+        visit_decay: float = 0.999,
+        split_threshold_max: float = 10.0,
+        split_threshold_decay: float = 0.9999,
+        num_splits: int = 3,
+        q_init: float = 0.0,
+        split_gain: str = "policy",
+        max_nodes: int = 1023,
+        feature_bounds: Sequence[tuple[float, float] | None] | None = None,
+        bounds_warmup_steps: int = 1000,
+        seed: int | None = None,
+        feature_names: Sequence[str] | None = None,
+        action_names: Sequence[str] | None = None,
+    ) -> None:
+        config = CQIConfig(
+            gamma=gamma,
+            alpha=alpha,
+            visit_decay=visit_decay,
+            split_threshold_max=split_threshold_max,
+            split_threshold_decay=split_threshold_decay,
+            num_splits=num_splits,
+            q_init=q_init,
+            split_gain=split_gain,
+            max_nodes=max_nodes,
+            bounds_warmup_steps=bounds_warmup_steps,
+            feature_bounds=None if feature_bounds is None else tuple(feature_bounds),
+        )
+        super().__init__(observation_space, action_space, config, seed, feature_names, action_names)
+
+    def _build_buffers(self) -> tuple[np.ndarray, np.ndarray]:
+        c = self.config
+        low, high, pending = root_box(self.observation_space, c.feature_bounds)
+        if pending.any() and c.bounds_warmup_steps == 0:
+            f = int(np.flatnonzero(pending)[0])
+            raise ValueError(
+                f"feature {f} is unbounded in the observation space "
+                f"(low={self.observation_space.low[f]}, high={self.observation_space.high[f]}); "
+                "pass feature_bounds or a positive bounds_warmup_steps"
+            )
+        ints, floats = section_sizes(c.max_nodes, self.n_features, self.n_actions, c.num_splits)
+        size = 8 * (ints + floats)
+        if size > MAX_BUFFER_BYTES:
+            raise ValueError(
+                f"max_nodes={c.max_nodes} with {self.n_features} features, {self.n_actions} actions and "
+                f"num_splits={c.num_splits} needs {size / 2**30:.1f} GiB; lower max_nodes or num_splits"
+            )
+        fb, ib = allocate(
+            ALGO_CQI, c.max_nodes, self.n_features, self.n_actions, ints, floats,
+            low, high, c.gamma, c.alpha, c.q_init,
+        )  # fmt: skip
+        ib[I_NUM_SPLITS] = c.num_splits
+        ib[I_SPLIT_GAIN] = SPLIT_GAINS[c.split_gain]
+        ib[I_WARMUP_LEFT] = c.bounds_warmup_steps if pending.any() else 0
+        fb[F_VISIT_DECAY] = c.visit_decay
+        fb[F_SPLIT_MAX] = c.split_threshold_max
+        fb[F_SPLIT_DECAY] = c.split_threshold_decay
+        fb[F_SPLIT_THRESHOLD] = c.split_threshold_max
+        cand = cqi_views(fb, ib)
+        cand.pending[:] = pending
+        cand.warm_low[:] = np.inf
+        cand.warm_high[:] = -np.inf
+        reset_candidates(tree_views(fb, ib), cand, 0, c.num_splits)
+        return fb, ib
+
+    @property
+    def split_threshold(self) -> float:
+        """The current split threshold ``h``."""
+        return float(self._fb[F_SPLIT_THRESHOLD])
+
+    @property
+    def warming_up(self) -> bool:
+        """True while unbounded features still wait for their range (no split until then)."""
+        return bool(self._ib[I_WARMUP_LEFT] > 0)

@@ -1,0 +1,224 @@
+"""Compiled CQI update rules (DESIGN section 3, steps 1-6) over the learner buffers.
+
+The CQI section of the buffers holds, per leaf slot, the candidate splits:
+``cand_value[slot, k]`` is the split value of candidate ``k``, which tests feature
+``k // num_splits`` (NaN when the box leaves no room for it); ``cand_q[slot, k, side, a]`` and
+``cand_visits[slot, k, side]`` are its per-side statistics, side 0 being ``x[f] < value``.
+It also holds the warm-up state for features whose bounds are learnt from data: ``pending[f]``
+(1 while feature ``f`` waits for its bounds) and the running ``warm_low`` / ``warm_high``.
+"""
+
+from __future__ import annotations
+
+from collections import namedtuple
+
+import numpy as np
+from numba import njit
+from numba.extending import register_jitable
+
+from cqi.buffers import matrix, tensor3, tensor4, vector
+from cqi.tree import (
+    F_ALPHA,
+    F_GAMMA,
+    I_MAX_NODES,
+    I_N_ACTIONS,
+    I_N_FEATURES,
+    I_STEPS,
+    LEARNER_FLOAT_SLOTS,
+    LEARNER_SLOTS,
+    NO_SPLIT,
+    can_grow,
+    decayed,
+    greedy,
+    grow,
+    leaf_of,
+    learner_offsets,
+    max_slots,
+    row_max,
+    tree_views,
+    update_path_visits,
+)
+
+ALGO_CQI = 1
+
+# Int header (learner part).
+I_NUM_SPLITS = LEARNER_SLOTS
+I_SPLIT_GAIN = LEARNER_SLOTS + 1
+I_WARMUP_LEFT = LEARNER_SLOTS + 2
+
+# Float header (learner part).
+F_VISIT_DECAY = LEARNER_FLOAT_SLOTS
+F_SPLIT_MAX = LEARNER_FLOAT_SLOTS + 1
+F_SPLIT_DECAY = LEARNER_FLOAT_SLOTS + 2
+F_SPLIT_THRESHOLD = LEARNER_FLOAT_SLOTS + 3  # h, the current split threshold
+
+GAIN_POLICY = 0
+GAIN_LEAF = 1
+GAIN_PAPER = 2
+SPLIT_GAINS = {"policy": GAIN_POLICY, "leaf": GAIN_LEAF, "paper": GAIN_PAPER}
+
+CQIArrays = namedtuple("CQIArrays", ["cand_value", "cand_q", "cand_visits", "pending", "warm_low", "warm_high"])
+
+
+def section_sizes(max_nodes: int, n_features: int, n_actions: int, num_splits: int):
+    """(ints, floats) the CQI section needs."""
+    slots = (max_nodes + 1) // 2
+    c = n_features * num_splits
+    ints = n_features
+    floats = slots * c * (1 + 2 * n_actions + 2) + 2 * n_features
+    return ints, floats
+
+
+@register_jitable
+def cqi_views(fb, ib):
+    f = ib[I_N_FEATURES]
+    a = ib[I_N_ACTIONS]
+    slots = max_slots(ib[I_MAX_NODES])
+    c = f * ib[I_NUM_SPLITS]
+    i, j = learner_offsets(ib)
+    pending = vector(ib, i, f)
+    cand_value = matrix(fb, j, slots, c)
+    j += slots * c
+    cand_q = tensor4(fb, j, slots, c, 2, a)
+    j += slots * c * 2 * a
+    cand_visits = tensor3(fb, j, slots, c, 2)
+    j += slots * c * 2
+    warm_low = vector(fb, j, f)
+    warm_high = vector(fb, j + f, f)
+    return CQIArrays(cand_value, cand_q, cand_visits, pending, warm_low, warm_high)
+
+
+@njit(cache=True)
+def reset_feature_candidates(t, c, node, feature, num_splits):
+    """Candidates of ``node`` on ``feature``: ``u = lo + (hi - lo) * i / (num_splits + 1)`` for
+    ``i = 1..num_splits``, kept only when finite and strictly inside the box; both sides start
+    from a copy of the node's Q with visit frequency 0.5."""
+    s = t.slot[node]
+    lo = t.box_low[node, feature]
+    hi = t.box_high[node, feature]
+    bounded = np.isfinite(lo) and np.isfinite(hi)
+    for i in range(num_splits):
+        k = feature * num_splits + i
+        u = lo + (hi - lo) * (i + 1) / (num_splits + 1) if bounded else np.nan
+        c.cand_value[s, k] = u if (np.isfinite(u) and lo < u < hi) else np.nan
+        for side in range(2):
+            c.cand_q[s, k, side, :] = t.q[node, :]
+            c.cand_visits[s, k, side] = 0.5
+
+
+@njit(cache=True)
+def reset_candidates(t, c, node, num_splits):
+    for feature in range(t.box_low.shape[1]):
+        reset_feature_candidates(t, c, node, feature, num_splits)
+
+
+@njit(cache=True)
+def warm_up(ib, t, c, obs, next_obs, num_splits):
+    """Track the range of the features still waiting for bounds; when the warm-up ends, the
+    root's open box sides become the extremes seen, and those features get their candidates.
+    (Splits wait for the warm-up to end, so the root is still the only leaf.)"""
+    for f in range(obs.shape[0]):
+        if c.pending[f]:
+            c.warm_low[f] = min(c.warm_low[f], obs[f], next_obs[f])
+            c.warm_high[f] = max(c.warm_high[f], obs[f], next_obs[f])
+    ib[I_WARMUP_LEFT] -= 1
+    if ib[I_WARMUP_LEFT] == 0:
+        for f in range(obs.shape[0]):
+            if c.pending[f]:
+                c.pending[f] = 0
+                if not np.isfinite(t.box_low[0, f]):
+                    t.box_low[0, f] = c.warm_low[f]
+                if not np.isfinite(t.box_high[0, f]):
+                    t.box_high[0, f] = c.warm_high[f]
+                reset_feature_candidates(t, c, 0, f, num_splits)
+
+
+@njit(cache=True)
+def split_on_candidate(ib, t, c, leaf, k, num_splits):
+    """Split ``leaf`` on candidate ``k`` at the candidate's own value; each child takes its
+    side's Q (copied) and visit frequency, then gets fresh candidates from its own box."""
+    s = t.slot[leaf]
+    value = c.cand_value[s, k]
+    left = grow(ib, t, leaf, k // num_splits, value)
+    right = left + 1
+    # The left child inherits slot s, so read the candidate's statistics before rebuilding.
+    t.q[left, :] = c.cand_q[s, k, 0, :]
+    t.q[right, :] = c.cand_q[s, k, 1, :]
+    t.visits[left] = c.cand_visits[s, k, 0]
+    t.visits[right] = c.cand_visits[s, k, 1]
+    reset_candidates(t, c, left, num_splits)
+    reset_candidates(t, c, right, num_splits)
+
+
+@njit(cache=True)
+def cqi_observe(fb, ib, obs, action, reward, next_obs, terminated):
+    """One CQI step on ``(obs, action, reward, next_obs, terminated)``.
+
+    Returns the id of the leaf it split, or ``NO_SPLIT``. The transition must be well formed
+    (``check_transition``; the loops check what comes from outside). A truncated transition is
+    passed with ``terminated=False``: it still bootstraps.
+    """
+    t = tree_views(fb, ib)
+    c = cqi_views(fb, ib)
+    gamma = fb[F_GAMMA]
+    alpha = fb[F_ALPHA]
+    decay = fb[F_VISIT_DECAY]
+    num_splits = ib[I_NUM_SPLITS]
+    ib[I_STEPS] += 1
+    if ib[I_WARMUP_LEFT] > 0:
+        warm_up(ib, t, c, obs, next_obs, num_splits)
+
+    # 1. target, from the leaf of s' before any update of this step.
+    leaf = leaf_of(t.feature, t.threshold, t.children_left, t.children_right, obs)
+    if terminated:
+        target = reward
+    else:
+        nxt = leaf_of(t.feature, t.threshold, t.children_left, t.children_right, next_obs)
+        target = reward + gamma * row_max(t.q, nxt)
+    # 2. the leaf's Q.
+    t.q[leaf, action] = (1.0 - alpha) * t.q[leaf, action] + alpha * target
+    # 3. visit frequencies on the path; V_P is their product.
+    path_visits = update_path_visits(t.visits, t.parent, t.children_left, t.children_right, leaf, decay)
+    # 4. the leaf's candidates.
+    s = t.slot[leaf]
+    n_candidates = c.cand_value.shape[1]
+    for k in range(n_candidates):
+        value = c.cand_value[s, k]
+        if np.isnan(value):
+            continue
+        side = 0 if obs[k // num_splits] < value else 1
+        c.cand_q[s, k, side, action] = (1.0 - alpha) * c.cand_q[s, k, side, action] + alpha * target
+        c.cand_visits[s, k, side] = c.cand_visits[s, k, side] * decay + (1.0 - decay)
+        c.cand_visits[s, k, 1 - side] = decayed(c.cand_visits[s, k, 1 - side], decay)
+    # 5. gains: what each side gains by its own best action over a baseline.
+    mode = ib[I_SPLIT_GAIN]
+    n_actions = t.q.shape[1]
+    policy_action = greedy(t.q, leaf)
+    best_gain = -np.inf
+    best_k = -1
+    for k in range(n_candidates):
+        if np.isnan(c.cand_value[s, k]):
+            continue
+        total = 0.0
+        for side in range(2):
+            side_max = c.cand_q[s, k, side, 0]
+            for a in range(1, n_actions):
+                side_max = max(side_max, c.cand_q[s, k, side, a])
+            if mode == GAIN_POLICY:
+                baseline = c.cand_q[s, k, side, policy_action]
+            elif mode == GAIN_LEAF:
+                baseline = t.q[leaf, policy_action]
+            else:
+                baseline = t.q[leaf, action]
+            total += c.cand_visits[s, k, side] * (side_max - baseline)
+        gain = path_visits * total
+        if gain > best_gain:
+            best_gain = gain
+            best_k = k
+    # 6. split, or lower the bar.
+    if best_k >= 0 and ib[I_WARMUP_LEFT] == 0 and best_gain > fb[F_SPLIT_THRESHOLD] and can_grow(ib):
+        split_on_candidate(ib, t, c, leaf, best_k, num_splits)
+        fb[F_SPLIT_THRESHOLD] = fb[F_SPLIT_MAX]
+        return leaf
+    fb[F_SPLIT_THRESHOLD] = fb[F_SPLIT_THRESHOLD] * fb[F_SPLIT_DECAY]
+    return NO_SPLIT

@@ -1,0 +1,103 @@
+"""The compiled entry points every loop uses, whatever the learner.
+
+``observe`` dispatches on the algorithm code stored in the buffers, so one compiled training
+loop (generic or fused) serves every learner. The generic Gymnasium loop calls the
+``*_remembered`` kernels: the loop's current observation and action live in the buffers, so a
+non-terminal step is a single compiled call (observe the last transition, act on the new state).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from cqi.learners.cqi_kernels import ALGO_CQI, cqi_observe
+from cqi.tree import (
+    BAD_ALGORITHM,
+    BAD_OBSERVATION,
+    BAD_REWARD,
+    I_ALGO,
+    I_LAST_ACTION,
+    I_N_FEATURES,
+    NO_SPLIT,
+    act,
+    all_finite,
+    check_transition,
+    last_obs_view,
+)
+
+# observe_and_act returns the action, plus SPLIT_FLAG when the observed step split a leaf.
+SPLIT_FLAG = 1 << 24
+
+
+@njit(cache=True)
+def observe_unchecked(fb, ib, obs, action, reward, next_obs, terminated):
+    """One learning step on a well-formed transition: the id of the node split, or NO_SPLIT."""
+    if ib[I_ALGO] == ALGO_CQI:
+        return cqi_observe(fb, ib, obs, action, reward, next_obs, terminated)
+    return BAD_ALGORITHM
+
+
+@njit(cache=True)
+def observe(fb, ib, obs, action, reward, next_obs, terminated):
+    """One learning step: the id of the node split, ``NO_SPLIT``, or a negative error code
+    (nothing changed) when the transition is malformed."""
+    status = check_transition(ib, obs, action, reward, next_obs)
+    if status != NO_SPLIT:
+        return status
+    return observe_unchecked(fb, ib, obs, action, reward, next_obs, terminated)
+
+
+@njit(cache=True)
+def check_observation(ib, obs):
+    """NO_SPLIT when ``obs`` has the right length and only finite values, else BAD_OBSERVATION."""
+    if obs.shape[0] != ib[I_N_FEATURES] or not all_finite(obs):
+        return BAD_OBSERVATION
+    return NO_SPLIT
+
+
+@njit(cache=True)
+def checked_act(fb, ib, obs, epsilon, u):
+    """``act`` after checking the observation; negative on bad input."""
+    if check_observation(ib, obs) != NO_SPLIT:
+        return BAD_OBSERVATION
+    return act(fb, ib, obs, epsilon, u)
+
+
+@njit(cache=True)
+def act_and_remember(fb, ib, obs, epsilon, u):
+    """Act on ``obs`` and keep ``(obs, action)`` as the start of the next transition."""
+    a = checked_act(fb, ib, obs, epsilon, u)
+    if a >= 0:
+        last_obs_view(fb, ib)[:] = obs
+        ib[I_LAST_ACTION] = a
+    return a
+
+
+@njit(cache=True)
+def observe_remembered(fb, ib, reward, next_obs, terminated):
+    """Observe the transition from the remembered ``(obs, action)`` to ``next_obs``."""
+    if check_observation(ib, next_obs) != NO_SPLIT:
+        return BAD_OBSERVATION
+    if not np.isfinite(reward):
+        return BAD_REWARD
+    return observe_unchecked(fb, ib, last_obs_view(fb, ib), ib[I_LAST_ACTION], reward, next_obs, terminated)
+
+
+@njit(cache=True)
+def observe_and_act(fb, ib, reward, next_obs, epsilon, u):
+    """A non-terminal step of the generic loop: observe the remembered transition, then act on
+    ``next_obs`` and remember it. (The remembered observation was checked when it arrived.)
+
+    Returns the new action (``+ SPLIT_FLAG`` if the step split a leaf) or a negative error code.
+    """
+    if check_observation(ib, next_obs) != NO_SPLIT:
+        return BAD_OBSERVATION
+    if not np.isfinite(reward):
+        return BAD_REWARD
+    last = last_obs_view(fb, ib)
+    status = observe_unchecked(fb, ib, last, ib[I_LAST_ACTION], reward, next_obs, False)
+    a = act(fb, ib, next_obs, epsilon, u)
+    last[:] = next_obs
+    ib[I_LAST_ACTION] = a
+    return a + SPLIT_FLAG if status != NO_SPLIT else a

@@ -1,0 +1,314 @@
+"""Training and evaluation loops.
+
+Both run in chunks of at most ``CHUNK_STEPS`` steps. For each chunk the loop draws, up front, one
+uniform per action from the learner's (or the evaluation's) generator and one epsilon per step
+from the schedule; the generic Gymnasium loop and the compiled loops consume those arrays in the
+same order, which is why they produce the same trees bit for bit, and why the result does not
+depend on the chunk size.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import gymnasium as gym
+import numpy as np
+from tqdm.auto import tqdm
+
+from cqi.callbacks import Callback, Progress, as_callback
+from cqi.learners import kernels
+from cqi.learners.base import TreeLearner, check_int, check_real
+from cqi.policy import TreePolicy, policy_act
+from cqi.schedules import PAPER_SCHEDULE, as_schedule
+from cqi.tree import NO_SPLIT, explore_action
+
+if TYPE_CHECKING:
+    from cqi.schedules import Schedule
+
+CHUNK_STEPS = 16_384
+
+
+@dataclass
+class EpisodeStats:
+    """Episodes that ended during one chunk."""
+
+    rewards: list[float] = field(default_factory=list)
+    lengths: list[int] = field(default_factory=list)
+    end_steps: list[int] = field(default_factory=list)
+    successes: list[bool | None] = field(default_factory=list)
+
+
+def check_env(agent: TreeLearner, env: gym.Env) -> None:
+    obs_space, act_space = env.observation_space, env.action_space
+    if not isinstance(obs_space, gym.spaces.Box) or obs_space.shape != (agent.n_features,):
+        raise ValueError(
+            f"the environment's observation space {obs_space} does not match the learner's "
+            f"({agent.n_features} features)"
+        )
+    if not isinstance(act_space, gym.spaces.Discrete) or int(act_space.n) != agent.n_actions:
+        raise ValueError(
+            f"the environment's action space {act_space} does not match the learner's ({agent.n_actions} actions)"
+        )
+
+
+def success_of(info: dict[str, Any]) -> bool | None:
+    """An episode's success, when the environment reports one (``info["is_success"]``)."""
+    value = info.get("is_success")
+    return None if value is None else bool(value)
+
+
+class GenericLoop:
+    """Training on any Gymnasium environment: one compiled call per non-terminal step."""
+
+    def __init__(self, agent: TreeLearner, env: gym.Env, obs: np.ndarray) -> None:
+        self.agent, self.env, self.obs = agent, env, obs
+        self.episode_reward = 0.0
+        self.episode_start = agent.num_timesteps  # global step at which the episode began
+
+    def run(self, eps: np.ndarray, us: np.ndarray, on_split: Any) -> EpisodeStats:
+        try:
+            return self._run(eps.tolist(), us.tolist(), on_split)
+        except TypeError as e:  # numba cannot type what the environment returned
+            raise ValueError(f"the environment returned something the learner cannot use: {e}") from None
+
+    def _run(self, eps: list[float], us: list[float], on_split: Any) -> EpisodeStats:
+        agent = self.agent
+        fb, ib = agent._fb, agent._ib
+        step, reset = self.env.step, self.env.reset
+        observe_and_act, observe_remembered = kernels.observe_and_act, kernels.observe_remembered
+        act_and_remember = kernels.act_and_remember
+        split_flag = kernels.SPLIT_FLAG
+        last = len(eps) - 1
+        stats = EpisodeStats()
+        ep_reward = self.episode_reward
+        action = act_and_remember(fb, ib, self.obs, eps[0], us[0])
+        if action < 0:
+            raise agent._transition_error(action, self.obs, None, None, self.obs)
+        for i in range(last + 1):
+            next_obs, reward, terminated, truncated, info = step(action)
+            ep_reward += reward
+            if not (terminated or truncated or i == last):
+                code = observe_and_act(fb, ib, reward, next_obs, eps[i + 1], us[i + 1])
+                if code >= split_flag:
+                    code -= split_flag
+                    on_split()
+                elif code < 0:
+                    raise agent._transition_error(code, None, action, reward, next_obs)
+                action = code
+                continue
+            if type(next_obs) is not np.ndarray:
+                next_obs = agent._obs(next_obs)
+            status = observe_remembered(fb, ib, reward, next_obs, bool(terminated))
+            if status < NO_SPLIT:
+                raise agent._transition_error(status, None, action, reward, next_obs)
+            if status != NO_SPLIT:
+                on_split()
+            if terminated or truncated:
+                now = agent.num_timesteps
+                stats.rewards.append(float(ep_reward))
+                stats.lengths.append(now - self.episode_start)
+                stats.end_steps.append(now)
+                stats.successes.append(success_of(info))
+                ep_reward, self.episode_start = 0.0, now
+                obs, _ = reset()
+                obs = agent._obs(obs) if type(obs) is not np.ndarray else obs
+            else:
+                obs = next_obs
+            if i < last:
+                action = act_and_remember(fb, ib, obs, eps[i + 1], us[i + 1])
+                if action < 0:
+                    raise agent._transition_error(action, obs, None, None, obs)
+        self.obs = obs
+        self.episode_reward = ep_reward
+        return stats
+
+    def finish(self) -> None:
+        """Nothing to write back: the environment stepped itself."""
+
+
+def make_loop(agent: TreeLearner, env: gym.Env, obs: np.ndarray) -> Any:
+    return GenericLoop(agent, env, obs)
+
+
+def train(
+    agent: TreeLearner,
+    env: gym.Env,
+    total_timesteps: int,
+    *,
+    epsilon: Schedule | float | Any = None,
+    callback: Callback | Any = None,
+    progress_bar: bool = False,
+) -> None:
+    """The body of ``agent.learn`` (see there)."""
+    total = check_int("total_timesteps", total_timesteps, 0)
+    schedule = as_schedule(PAPER_SCHEDULE if epsilon is None else epsilon)
+    cb = as_callback(callback)
+    check_env(agent, env)
+    agent._adopt_names(env)
+    obs, _ = env.reset(seed=agent._next_env_seed())
+    loop = make_loop(agent, env, agent._obs(obs))
+
+    def on_split() -> None:
+        cb.on_split(agent, agent.num_timesteps, agent.policy_before_last_split())
+
+    cb.on_training_start(agent, total)
+    done = 0
+    with tqdm(total=total, unit="step", unit_scale=True, disable=not progress_bar, desc=agent.algorithm) as bar:
+        while done < total:
+            n = min(CHUNK_STEPS, total - done)
+            t0 = agent.num_timesteps
+            eps = schedule.values(np.arange(t0, t0 + n, dtype=np.int64))
+            us = agent._rng.random(n)
+            stats = loop.run(eps, us, on_split)
+            done += n
+            bar.update(n)
+            bar.set_postfix(nodes=agent.n_nodes, refresh=False)
+            progress = Progress(
+                num_timesteps=agent.num_timesteps,
+                steps_done=done,
+                total_timesteps=total,
+                n_nodes=agent.n_nodes,
+                episode_rewards=np.asarray(stats.rewards, dtype=np.float64),
+                episode_lengths=np.asarray(stats.lengths, dtype=np.int64),
+                episode_end_steps=np.asarray(stats.end_steps, dtype=np.int64),
+            )
+            if cb.on_chunk_end(agent, progress) is False:
+                break
+    loop.finish()
+    cb.on_training_end(agent)
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Result of :func:`evaluate`. Rewards are per completed episode; the episode still running
+    when the step budget ends is not counted."""
+
+    mean_episode_reward: float
+    median_episode_reward: float
+    success_rate: float | None  # share of episodes reaching the goal, if the env says
+    n_episodes: int
+    n_nodes: int | None
+    steps: int
+    epsilon: float
+    episode_rewards: np.ndarray = field(repr=False, compare=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (NaN, when no episode ended, becomes None)."""
+        out = {k: v for k, v in asdict(self).items() if k != "episode_rewards"}
+        for k, v in out.items():
+            if isinstance(v, float) and math.isnan(v):
+                out[k] = None
+        return out
+
+
+def summarize(
+    rewards: list[float],
+    successes: list[bool | None],
+    n_nodes: int | None,
+    steps: int,
+    epsilon: float,
+) -> Evaluation:
+    r = np.asarray(rewards, dtype=np.float64)
+    known = [s for s in successes if s is not None]
+    rate = (sum(known) / len(known)) if known and len(known) == len(successes) else None
+    return Evaluation(
+        mean_episode_reward=float(r.mean()) if len(r) else math.nan,
+        median_episode_reward=float(np.median(r)) if len(r) else math.nan,
+        success_rate=rate,
+        n_episodes=len(r),
+        n_nodes=n_nodes,
+        steps=steps,
+        epsilon=epsilon,
+        episode_rewards=r,
+    )
+
+
+def evaluate(
+    policy_or_agent: TreePolicy | TreeLearner | Any,
+    env: gym.Env,
+    *,
+    steps: int = 50_000,
+    epsilon: float = 0.05,
+    seed: int | None = None,
+) -> Evaluation:
+    """Run a policy for ``steps`` environment steps without learning, epsilon-greedy.
+
+    ``policy_or_agent``: a learner (its current tree is frozen first), a ``TreePolicy``, or any
+    object with an SB3-style ``predict(obs) -> (action, state)``. ``seed`` seeds the first reset
+    and the exploration draws (one uniform per action, as in training).
+    """
+    n_steps = check_int("steps", steps, 1)
+    eps = check_real("epsilon", epsilon, 0.0, 1.0)
+    policy = policy_or_agent.policy if isinstance(policy_or_agent, TreeLearner) else policy_or_agent
+    if isinstance(policy, TreePolicy):
+        check_env_for_policy(policy, env)
+    env_seeds, explore_seed = np.random.SeedSequence(seed).spawn(2)
+    env_seed = int(env_seeds.generate_state(1)[0])
+    rng = np.random.Generator(np.random.PCG64(explore_seed))
+    obs, _ = env.reset(seed=env_seed)
+    act = policy_actor(policy, int(env.action_space.n))
+    rewards: list[float] = []
+    successes: list[bool | None] = []
+    ep_reward = 0.0
+    done = 0
+    while done < n_steps:
+        us = rng.random(min(CHUNK_STEPS, n_steps - done)).tolist()
+        for u in us:
+            obs, reward, terminated, truncated, info = env.step(act(obs, eps, u))
+            ep_reward += float(reward)
+            if terminated or truncated:
+                rewards.append(ep_reward)
+                successes.append(success_of(info))
+                ep_reward = 0.0
+                obs, _ = env.reset()
+        done += len(us)
+    n_nodes = policy.n_nodes if isinstance(policy, TreePolicy) else None
+    return summarize(rewards, successes, n_nodes, n_steps, eps)
+
+
+def check_env_for_policy(policy: TreePolicy, env: gym.Env) -> None:
+    space = env.observation_space
+    if not isinstance(space, gym.spaces.Box) or space.shape != (policy.n_features,):
+        raise ValueError(
+            f"the environment's observation space {space} does not match the policy's {policy.n_features} features"
+        )
+    if not isinstance(env.action_space, gym.spaces.Discrete) or int(env.action_space.n) != policy.n_actions:
+        raise ValueError(
+            f"the environment's action space {env.action_space} does not match the policy's {policy.n_actions} actions"
+        )
+
+
+def policy_actor(policy: Any, n_actions: int) -> Any:
+    """``act(obs, epsilon, u) -> action`` for a TreePolicy (compiled) or any SB3-style policy."""
+    if isinstance(policy, TreePolicy):
+        arrays = (
+            policy.feature,
+            policy.threshold,
+            policy.children_left,
+            policy.children_right,
+            policy.action,
+        )
+        shape = (policy.n_features,)
+
+        def act_tree(obs: Any, epsilon: float, u: float) -> int:
+            x = np.asarray(obs, dtype=np.float64)
+            if x.shape != shape:
+                raise ValueError(f"observation has shape {x.shape}; the policy expects {shape}")
+            return int(policy_act(*arrays, n_actions, x, epsilon, u))
+
+        return act_tree
+    if not callable(getattr(policy, "predict", None)):
+        raise TypeError(
+            f"cannot evaluate {type(policy).__name__}: it is not a learner, a TreePolicy, or has no predict()"
+        )
+
+    def act_predict(obs: Any, epsilon: float, u: float) -> int:
+        explore = explore_action(epsilon, u, n_actions)
+        if explore >= 0:
+            return int(explore)
+        action, _ = policy.predict(obs, deterministic=True)
+        return int(np.asarray(action).reshape(-1)[0])
+
+    return act_predict

@@ -1,0 +1,137 @@
+"""The ``cqi`` command: files written, read back, and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from cqi.cli import main
+
+
+def test_train_writes_policy_and_metrics_then_eval_reads_them(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(
+        [
+            "train",
+            "--env",
+            "CartPole-v1",
+            "--algo",
+            "cqi",
+            "--gamma",
+            "0.99",
+            "--alpha",
+            "0.05",
+            "--split-threshold-max",
+            "1",
+            "--steps",
+            "20000",
+            "--eval-steps",
+            "3000",
+            "--seed",
+            "0",
+            "--out",
+            str(out),
+        ]
+    )
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert printed.startswith("|--- ") and "evaluation at epsilon 0.05: mean reward" in printed
+    metrics = json.loads((out / "metrics.json").read_text())
+    policy = json.loads((out / "policy.json").read_text())
+    for key in (
+        "mean_episode_reward",
+        "median_episode_reward",
+        "n_nodes",
+        "n_episodes",
+        "train_steps",
+        "eval_steps",
+        "seconds",
+    ):
+        assert key in metrics
+    assert metrics["train_steps"] == 20000 and metrics["eval_steps"] == 3000
+    assert metrics["config"]["learner"]["alpha"] == 0.05 and metrics["config"]["run"]["seed"] == 0
+    assert metrics["n_nodes"] == len(policy["nodes"]) > 1
+    assert policy["format"] == "cqi.tree" and policy["version"] == 1
+    assert (
+        main(
+            [
+                "eval",
+                str(out / "policy.json"),
+                "--env",
+                "CartPole-v1",
+                "--steps",
+                "2000",
+                "--epsilon",
+                "0",
+                "--seed",
+                "1",
+                "--json",
+            ]
+        )
+        == 0
+    )
+    result = json.loads(capsys.readouterr().out)
+    assert result["n_nodes"] == metrics["n_nodes"] and result["steps"] == 2000
+
+
+def test_same_seed_same_files(tmp_path, capsys):
+    for name in ("a", "b"):
+        assert (
+            main(
+                [
+                    "train",
+                    "--env",
+                    "CartPole-v1",
+                    "--steps",
+                    "5000",
+                    "--eval-steps",
+                    "1000",
+                    "--alpha",
+                    "0.1",
+                    "--split-threshold-max",
+                    "0.5",
+                    "--seed",
+                    "3",
+                    "--out",
+                    str(tmp_path / name),
+                ]
+            )
+            == 0
+        )
+    capsys.readouterr()
+    assert (tmp_path / "a" / "policy.json").read_text() == (tmp_path / "b" / "policy.json").read_text()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["train", "--alpha", "-3"], "alpha must be a number in (0, 1], got -3.0"),
+        (["train", "--env", "NoSuchEnv-v0"], "cannot make environment 'NoSuchEnv-v0'"),
+        (["train", "--algo", "dqn"], "--algo must be one of"),
+        (["train", "--split-gain", "nope"], "split_gain must be one of"),
+        (["eval", "missing.json"], "cannot read missing.json"),
+    ],
+)
+def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys, argv, message):
+    assert main([*argv, *(["--out", str(tmp_path / "x")] if argv[0] == "train" else [])]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("cqi: error: ") and message in err
+
+
+def test_malformed_policy_file(tmp_path, capsys):
+    path = tmp_path / "p.json"
+    path.write_text('{"format": "cqi.tree", "version": 7}')
+    assert main(["eval", str(path), "--env", "CartPole-v1"]) == 2
+    assert 'unsupported "version" 7' in capsys.readouterr().err
+
+
+def test_console_script_and_argparse_errors():
+    done = subprocess.run(
+        [sys.executable, "-m", "cqi.cli", "train", "--steps", "many"],
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 2 and "invalid int value: 'many'" in done.stderr

@@ -1,0 +1,45 @@
+"""``NUMBA_DISABLE_JIT=1`` runs the very same code as plain Python, with the same results."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).parent
+
+TRAIN = """
+import hashlib, sys
+sys.path.insert(0, {tests!r})
+import numpy as np, cqi
+from mdps import Corridor, ThresholdMDP
+for env, kw in ((Corridor(), dict(gamma=0.9, alpha=0.1, split_threshold_max=0.05)),
+                (ThresholdMDP(0.6, 1), dict(alpha=0.05, num_splits=4, split_threshold_max=0.2, split_gain="leaf"))):
+    agent = cqi.CQI(env.observation_space, env.action_space, seed=4, **kw).learn(env, 4000)
+    print(agent.n_nodes, hashlib.sha256(agent._fb.tobytes() + agent._ib.tobytes()).hexdigest())
+"""
+
+
+def no_jit_env() -> dict[str, str]:
+    return {**os.environ, "NUMBA_DISABLE_JIT": "1"}
+
+
+def test_plain_python_gives_bit_identical_training():
+    script = TRAIN.format(tests=str(HERE))
+    plain = subprocess.run([sys.executable, "-c", script], env=no_jit_env(), capture_output=True, text=True, check=True)
+    compiled = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
+    assert plain.stdout == compiled.stdout
+    assert len(plain.stdout.splitlines()) == 2 and all(int(line.split()[0]) > 1 for line in plain.stdout.splitlines())
+
+
+def test_core_tests_pass_without_jit():
+    if os.environ.get("NUMBA_DISABLE_JIT") == "1":
+        return  # already the plain-Python run
+    done = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-m", "core", "-p", "no:cacheprovider", str(HERE)],
+        env=no_jit_env(),
+        capture_output=True,
+        text=True,
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-2000:]
