@@ -44,7 +44,19 @@ def test_initial_state():
     assert c.cand_value[0, 0] == 0.5
     assert list(c.cand_q[0, 0, 0]) == [0.25, 0.25] and list(c.cand_q[0, 0, 1]) == [0.25, 0.25]
     assert list(c.cand_visits[0, 0]) == [0.5, 0.5]
+    assert list(c.cand_max[0, 0]) == [0.25, 0.25]
     assert agent.split_threshold == 1e9
+
+
+def test_candidate_side_maxima_track_the_side_q_values():
+    agent = tiny(split_threshold_max=1e9)
+    _, c = views(agent)
+    rng = np.random.default_rng(0)
+    for _ in range(300):  # rewards of both signs make side maxima rise and fall
+        agent.observe(
+            x(rng.random()), int(rng.integers(2)), float(rng.normal()), x(rng.random()), bool(rng.random() < 0.3)
+        )
+        assert np.array_equal(c.cand_max[0, 0], c.cand_q[0, 0].max(axis=1))
 
 
 def test_candidate_values_are_evenly_spaced_floats():
@@ -144,6 +156,7 @@ def primed(split_gain: str, h: float) -> cqi.CQI:
     t.q[0] = [1.0, 0.0]
     c.cand_q[0, 0, 0] = [0.0, 2.0]
     c.cand_q[0, 0, 1] = [1.0, 0.0]
+    c.cand_max[0, 0] = [2.0, 1.0]
     agent._fb[F_SPLIT_THRESHOLD] = h
     return agent
 

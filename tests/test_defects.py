@@ -190,19 +190,21 @@ def test_9_runs_are_seeded():
 
 @pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1", reason="measures the compiled loop's memory")
 def test_10_memory_does_not_grow_with_steps():
-    env = Corridor()
-    agent = cqi.CQI(env.observation_space, env.action_space, split_threshold_max=0.05, alpha=0.1, seed=0)
+    env = gym.make("cqi/RobotNavA-v0")
+    agent = cqi.CQI(env.observation_space, env.action_space, alpha=0.05, split_threshold_max=1.0, seed=0)
     sizes = agent._fb.nbytes, agent._ib.nbytes
-    agent.learn(env, 2_000)
+    chunk = cqi.training.CHUNK_STEPS
+    agent.learn(env, chunk)
     tracemalloc.start()
-    agent.learn(env, 20_000)
+    agent.learn(env, 3 * chunk)
     _, peak_short = tracemalloc.get_traced_memory()
     tracemalloc.reset_peak()
-    agent.learn(env, 200_000)
+    agent.learn(env, 30 * chunk)
     _, peak_long = tracemalloc.get_traced_memory()
     tracemalloc.stop()
+    assert agent.n_nodes > 5
     assert (agent._fb.nbytes, agent._ib.nbytes) == sizes
-    assert peak_long < peak_short + 512 * 1024  # ten times the steps, no more memory
+    assert peak_long < peak_short + 256 * 1024  # ten times the steps, no more memory
 
 
 def test_11_terminal_and_truncated_transitions_differ():

@@ -4,6 +4,7 @@ The heart is Conservative Q-Improvement (Roth et al. 2019): Q-learning whose sta
 is a binary decision tree that grows only when a split would improve the policy.
 """
 
+from cqi import envs  # registers the cqi/ environments
 from cqi.callbacks import Callback, EpisodeLog, Progress, SplitSnapshots
 from cqi.errors import PolicyFormatError
 from cqi.io import load_policy, save_policy
@@ -27,6 +28,7 @@ __all__ = [
     "Schedule",
     "SplitSnapshots",
     "TreePolicy",
+    "envs",
     "evaluate",
     "load_policy",
     "save_policy",

@@ -79,6 +79,13 @@ class FunctionCallback(Callback):
         return self.fn(agent, progress)
 
 
+def listens_to_splits(callback: Callback) -> bool:
+    """Whether ``on_split`` does anything (it is not the base class's no-op)."""
+    if isinstance(callback, CallbackList):
+        return any(listens_to_splits(c) for c in callback.callbacks)
+    return type(callback).on_split is not Callback.on_split
+
+
 def as_callback(callback: Any) -> Callback:
     if callback is None:
         return CallbackList([])

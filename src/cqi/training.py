@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm.auto import tqdm
 
-from cqi.callbacks import Callback, Progress, as_callback
+from cqi.callbacks import Callback, Progress, as_callback, listens_to_splits
 from cqi.learners import kernels
 from cqi.learners.base import TreeLearner, check_int, check_real
 from cqi.policy import TreePolicy, policy_act
@@ -27,17 +27,16 @@ from cqi.tree import NO_SPLIT, explore_action
 if TYPE_CHECKING:
     from cqi.schedules import Schedule
 
-CHUNK_STEPS = 16_384
+CHUNK_STEPS = 32_768
 
 
 @dataclass
 class EpisodeStats:
-    """Episodes that ended during one chunk."""
+    """Episodes that ended during one chunk: reward, length, and the global step it ended at."""
 
-    rewards: list[float] = field(default_factory=list)
-    lengths: list[int] = field(default_factory=list)
-    end_steps: list[int] = field(default_factory=list)
-    successes: list[bool | None] = field(default_factory=list)
+    rewards: np.ndarray
+    lengths: np.ndarray
+    end_steps: np.ndarray
 
 
 def check_env(agent: TreeLearner, env: gym.Env) -> None:
@@ -81,7 +80,9 @@ class GenericLoop:
         act_and_remember = kernels.act_and_remember
         split_flag = kernels.SPLIT_FLAG
         last = len(eps) - 1
-        stats = EpisodeStats()
+        rewards: list[float] = []
+        lengths: list[int] = []
+        end_steps: list[int] = []
         ep_reward = self.episode_reward
         action = act_and_remember(fb, ib, self.obs, eps[0], us[0])
         if action < 0:
@@ -107,10 +108,9 @@ class GenericLoop:
                 on_split()
             if terminated or truncated:
                 now = agent.num_timesteps
-                stats.rewards.append(float(ep_reward))
-                stats.lengths.append(now - self.episode_start)
-                stats.end_steps.append(now)
-                stats.successes.append(success_of(info))
+                rewards.append(float(ep_reward))
+                lengths.append(now - self.episode_start)
+                end_steps.append(now)
                 ep_reward, self.episode_start = 0.0, now
                 obs, _ = reset()
                 obs = agent._obs(obs) if type(obs) is not np.ndarray else obs
@@ -122,14 +122,19 @@ class GenericLoop:
                     raise agent._transition_error(action, obs, None, None, obs)
         self.obs = obs
         self.episode_reward = ep_reward
-        return stats
+        return EpisodeStats(
+            np.array(rewards, dtype=np.float64), np.array(lengths, dtype=np.int64), np.array(end_steps, dtype=np.int64)
+        )
 
     def finish(self) -> None:
         """Nothing to write back: the environment stepped itself."""
 
 
 def make_loop(agent: TreeLearner, env: gym.Env, obs: np.ndarray) -> Any:
-    return GenericLoop(agent, env, obs)
+    """The fused compiled loop on RobotNav, else the generic Gymnasium loop."""
+    from cqi.fused import fused_training_loop
+
+    return fused_training_loop(agent, env, obs) or GenericLoop(agent, env, obs)
 
 
 def train(
@@ -151,7 +156,8 @@ def train(
     loop = make_loop(agent, env, agent._obs(obs))
 
     def on_split() -> None:
-        cb.on_split(agent, agent.num_timesteps, agent.policy_before_last_split())
+        if listens_to_splits(cb):  # freezing the pre-split tree costs more than the split itself
+            cb.on_split(agent, agent.num_timesteps, agent.policy_before_last_split())
 
     cb.on_training_start(agent, total)
     done = 0
@@ -170,9 +176,9 @@ def train(
                 steps_done=done,
                 total_timesteps=total,
                 n_nodes=agent.n_nodes,
-                episode_rewards=np.asarray(stats.rewards, dtype=np.float64),
-                episode_lengths=np.asarray(stats.lengths, dtype=np.int64),
-                episode_end_steps=np.asarray(stats.end_steps, dtype=np.int64),
+                episode_rewards=stats.rewards,
+                episode_lengths=stats.lengths,
+                episode_end_steps=stats.end_steps,
             )
             if cb.on_chunk_end(agent, progress) is False:
                 break
@@ -248,6 +254,11 @@ def evaluate(
     env_seed = int(env_seeds.generate_state(1)[0])
     rng = np.random.Generator(np.random.PCG64(explore_seed))
     obs, _ = env.reset(seed=env_seed)
+    from cqi.fused import fused_evaluation
+
+    fused = fused_evaluation(policy, env, obs, n_steps, eps, rng, CHUNK_STEPS)
+    if fused is not None:
+        return fused
     act = policy_actor(policy, int(env.action_space.n))
     rewards: list[float] = []
     successes: list[bool | None] = []

@@ -42,7 +42,9 @@ I_N_NODES = 4
 I_STEPS = 5  # transitions observed so far
 I_LAST_ACTION = 6  # action of the transition waiting to be observed (generic loop)
 I_N_SLOTS = 7
-LEARNER_SLOTS = 8  # header indices from here on belong to the learner
+I_LAST_LEAF = 8  # leaf of the remembered observation (-1: unknown)
+I_NEXT_LEAF = 9  # leaf of the last observed next state, as the tree stands after that step (-1: unknown)
+LEARNER_SLOTS = 10  # header indices from here on belong to the learner
 
 # Float header.
 F_GAMMA = 0
@@ -169,6 +171,8 @@ def allocate(
     ib[I_N_NODES] = 1
     ib[I_N_SLOTS] = 1
     ib[I_LAST_ACTION] = -1
+    ib[I_LAST_LEAF] = -1
+    ib[I_NEXT_LEAF] = -1
     fb[F_GAMMA] = gamma
     fb[F_ALPHA] = alpha
     fb[F_Q_INIT] = q_init

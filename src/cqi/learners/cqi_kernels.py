@@ -3,7 +3,9 @@
 The CQI section of the buffers holds, per leaf slot, the candidate splits:
 ``cand_value[slot, k]`` is the split value of candidate ``k``, which tests feature
 ``k // num_splits`` (NaN when the box leaves no room for it); ``cand_q[slot, k, side, a]`` and
-``cand_visits[slot, k, side]`` are its per-side statistics, side 0 being ``x[f] < value``.
+``cand_visits[slot, k, side]`` are its per-side statistics, side 0 being ``x[f] < value``;
+``cand_max[slot, k, side]`` is ``max(cand_q[slot, k, side])``, kept up to date so that a step
+looks over the actions of the visited side only.
 It also holds the warm-up state for features whose bounds are learnt from data: ``pending[f]``
 (1 while feature ``f`` waits for its bounds) and the running ``warm_low`` / ``warm_high``.
 """
@@ -23,6 +25,7 @@ from cqi.tree import (
     I_MAX_NODES,
     I_N_ACTIONS,
     I_N_FEATURES,
+    I_NEXT_LEAF,
     I_STEPS,
     LEARNER_FLOAT_SLOTS,
     LEARNER_SLOTS,
@@ -57,7 +60,9 @@ GAIN_LEAF = 1
 GAIN_PAPER = 2
 SPLIT_GAINS = {"policy": GAIN_POLICY, "leaf": GAIN_LEAF, "paper": GAIN_PAPER}
 
-CQIArrays = namedtuple("CQIArrays", ["cand_value", "cand_q", "cand_visits", "pending", "warm_low", "warm_high"])
+CQIArrays = namedtuple(
+    "CQIArrays", ["cand_value", "cand_q", "cand_visits", "cand_max", "pending", "warm_low", "warm_high"]
+)
 
 
 def section_sizes(max_nodes: int, n_features: int, n_actions: int, num_splits: int):
@@ -65,7 +70,7 @@ def section_sizes(max_nodes: int, n_features: int, n_actions: int, num_splits: i
     slots = (max_nodes + 1) // 2
     c = n_features * num_splits
     ints = n_features
-    floats = slots * c * (1 + 2 * n_actions + 2) + 2 * n_features
+    floats = slots * c * (1 + 2 * n_actions + 2 + 2) + 2 * n_features
     return ints, floats
 
 
@@ -83,9 +88,11 @@ def cqi_views(fb, ib):
     j += slots * c * 2 * a
     cand_visits = tensor3(fb, j, slots, c, 2)
     j += slots * c * 2
+    cand_max = tensor3(fb, j, slots, c, 2)
+    j += slots * c * 2
     warm_low = vector(fb, j, f)
     warm_high = vector(fb, j + f, f)
-    return CQIArrays(cand_value, cand_q, cand_visits, pending, warm_low, warm_high)
+    return CQIArrays(cand_value, cand_q, cand_visits, cand_max, pending, warm_low, warm_high)
 
 
 @njit(cache=True)
@@ -104,6 +111,7 @@ def reset_feature_candidates(t, c, node, feature, num_splits):
         for side in range(2):
             c.cand_q[s, k, side, :] = t.q[node, :]
             c.cand_visits[s, k, side] = 0.5
+            c.cand_max[s, k, side] = row_max(t.q, node)
 
 
 @njit(cache=True)
@@ -151,8 +159,10 @@ def split_on_candidate(ib, t, c, leaf, k, num_splits):
 
 
 @njit(cache=True)
-def cqi_observe(fb, ib, obs, action, reward, next_obs, terminated):
-    """One CQI step on ``(obs, action, reward, next_obs, terminated)``.
+def cqi_observe(fb, ib, obs, obs_leaf, action, reward, next_obs, terminated):
+    """One CQI step on ``(obs, action, reward, next_obs, terminated)``; ``obs_leaf`` is the leaf
+    of ``obs`` when the caller knows it, else -1. Leaves the leaf of ``next_obs`` (when it was
+    needed and no split moved it) in ``ib[I_NEXT_LEAF]``, so the next action needs no routing.
 
     Returns the id of the leaf it split, or ``NO_SPLIT``. The transition must be well formed
     (``check_transition``; the loops check what comes from outside). A truncated transition is
@@ -169,7 +179,8 @@ def cqi_observe(fb, ib, obs, action, reward, next_obs, terminated):
         warm_up(ib, t, c, obs, next_obs, num_splits)
 
     # 1. target, from the leaf of s' before any update of this step.
-    leaf = leaf_of(t.feature, t.threshold, t.children_left, t.children_right, obs)
+    leaf = obs_leaf if obs_leaf >= 0 else leaf_of(t.feature, t.threshold, t.children_left, t.children_right, obs)
+    nxt = -1
     if terminated:
         target = reward
     else:
@@ -179,46 +190,46 @@ def cqi_observe(fb, ib, obs, action, reward, next_obs, terminated):
     t.q[leaf, action] = (1.0 - alpha) * t.q[leaf, action] + alpha * target
     # 3. visit frequencies on the path; V_P is their product.
     path_visits = update_path_visits(t.visits, t.parent, t.children_left, t.children_right, leaf, decay)
-    # 4. the leaf's candidates.
-    s = t.slot[leaf]
-    n_candidates = c.cand_value.shape[1]
-    for k in range(n_candidates):
-        value = c.cand_value[s, k]
-        if np.isnan(value):
-            continue
-        side = 0 if obs[k // num_splits] < value else 1
-        c.cand_q[s, k, side, action] = (1.0 - alpha) * c.cand_q[s, k, side, action] + alpha * target
-        c.cand_visits[s, k, side] = c.cand_visits[s, k, side] * decay + (1.0 - decay)
-        c.cand_visits[s, k, 1 - side] = decayed(c.cand_visits[s, k, 1 - side], decay)
-    # 5. gains: what each side gains by its own best action over a baseline.
+    # 4-5. each candidate's statistics on the side the state falls on, then its gain: what each
+    # side would gain by its own best action over a baseline (one pass, feature-major).
     mode = ib[I_SPLIT_GAIN]
     n_actions = t.q.shape[1]
     policy_action = greedy(t.q, leaf)
+    leaf_baseline = t.q[leaf, policy_action] if mode == GAIN_LEAF else t.q[leaf, action]
+    s = t.slot[leaf]
+    values, cq, cv, cmax = c.cand_value[s], c.cand_q[s], c.cand_visits[s], c.cand_max[s]
     best_gain = -np.inf
     best_k = -1
-    for k in range(n_candidates):
-        if np.isnan(c.cand_value[s, k]):
-            continue
-        total = 0.0
-        for side in range(2):
-            side_max = c.cand_q[s, k, side, 0]
-            for a in range(1, n_actions):
-                side_max = max(side_max, c.cand_q[s, k, side, a])
-            if mode == GAIN_POLICY:
-                baseline = c.cand_q[s, k, side, policy_action]
-            elif mode == GAIN_LEAF:
-                baseline = t.q[leaf, policy_action]
-            else:
-                baseline = t.q[leaf, action]
-            total += c.cand_visits[s, k, side] * (side_max - baseline)
-        gain = path_visits * total
-        if gain > best_gain:
-            best_gain = gain
-            best_k = k
+    k = 0
+    for f in range(obs.shape[0]):
+        x = obs[f]
+        for _ in range(num_splits):
+            u = values[k]
+            if u == u:  # NaN marks a candidate the box leaves no room for
+                side = 0 if x < u else 1
+                cq[k, side, action] = (1.0 - alpha) * cq[k, side, action] + alpha * target
+                best = cq[k, side, 0]  # recomputed rather than patched: no unpredictable branch
+                for a in range(1, n_actions):
+                    best = max(best, cq[k, side, a])
+                cmax[k, side] = best
+                cv[k, side] = cv[k, side] * decay + (1.0 - decay)
+                cv[k, 1 - side] = decayed(cv[k, 1 - side], decay)
+                if mode == GAIN_POLICY:
+                    total = cv[k, 0] * (cmax[k, 0] - cq[k, 0, policy_action])
+                    total += cv[k, 1] * (cmax[k, 1] - cq[k, 1, policy_action])
+                else:
+                    total = cv[k, 0] * (cmax[k, 0] - leaf_baseline) + cv[k, 1] * (cmax[k, 1] - leaf_baseline)
+                gain = path_visits * total
+                if gain > best_gain:
+                    best_gain = gain
+                    best_k = k
+            k += 1
     # 6. split, or lower the bar.
     if best_k >= 0 and ib[I_WARMUP_LEFT] == 0 and best_gain > fb[F_SPLIT_THRESHOLD] and can_grow(ib):
         split_on_candidate(ib, t, c, leaf, best_k, num_splits)
         fb[F_SPLIT_THRESHOLD] = fb[F_SPLIT_MAX]
+        ib[I_NEXT_LEAF] = -1
         return leaf
     fb[F_SPLIT_THRESHOLD] = fb[F_SPLIT_THRESHOLD] * fb[F_SPLIT_DECAY]
+    ib[I_NEXT_LEAF] = nxt
     return NO_SPLIT

@@ -18,12 +18,19 @@ from cqi.tree import (
     BAD_REWARD,
     I_ALGO,
     I_LAST_ACTION,
+    I_LAST_LEAF,
+    I_N_ACTIONS,
     I_N_FEATURES,
+    I_NEXT_LEAF,
     NO_SPLIT,
     act,
     all_finite,
     check_transition,
+    explore_action,
+    greedy,
     last_obs_view,
+    leaf_of,
+    tree_views,
 )
 
 # observe_and_act returns the action, plus SPLIT_FLAG when the observed step split a leaf.
@@ -31,10 +38,11 @@ SPLIT_FLAG = 1 << 24
 
 
 @njit(cache=True)
-def observe_unchecked(fb, ib, obs, action, reward, next_obs, terminated):
-    """One learning step on a well-formed transition: the id of the node split, or NO_SPLIT."""
+def observe_unchecked(fb, ib, obs, obs_leaf, action, reward, next_obs, terminated):
+    """One learning step on a well-formed transition (``obs_leaf``: the leaf of ``obs`` or -1):
+    the id of the node split, or NO_SPLIT."""
     if ib[I_ALGO] == ALGO_CQI:
-        return cqi_observe(fb, ib, obs, action, reward, next_obs, terminated)
+        return cqi_observe(fb, ib, obs, obs_leaf, action, reward, next_obs, terminated)
     return BAD_ALGORITHM
 
 
@@ -45,7 +53,7 @@ def observe(fb, ib, obs, action, reward, next_obs, terminated):
     status = check_transition(ib, obs, action, reward, next_obs)
     if status != NO_SPLIT:
         return status
-    return observe_unchecked(fb, ib, obs, action, reward, next_obs, terminated)
+    return observe_unchecked(fb, ib, obs, -1, action, reward, next_obs, terminated)
 
 
 @njit(cache=True)
@@ -65,13 +73,27 @@ def checked_act(fb, ib, obs, epsilon, u):
 
 
 @njit(cache=True)
-def act_and_remember(fb, ib, obs, epsilon, u):
-    """Act on ``obs`` and keep ``(obs, action)`` as the start of the next transition."""
-    a = checked_act(fb, ib, obs, epsilon, u)
-    if a >= 0:
-        last_obs_view(fb, ib)[:] = obs
-        ib[I_LAST_ACTION] = a
+def remember_act(fb, ib, obs, leaf, epsilon, u):
+    """Act on ``obs`` (whose leaf is ``leaf``, or -1 to find it) and remember ``obs``, the action
+    and the leaf as the start of the next transition. Same action as ``act``."""
+    t = tree_views(fb, ib)
+    if leaf < 0:
+        leaf = leaf_of(t.feature, t.threshold, t.children_left, t.children_right, obs)
+    a = explore_action(epsilon, u, ib[I_N_ACTIONS])
+    if a < 0:
+        a = greedy(t.q, leaf)
+    last_obs_view(fb, ib)[:] = obs
+    ib[I_LAST_ACTION] = a
+    ib[I_LAST_LEAF] = leaf
     return a
+
+
+@njit(cache=True)
+def act_and_remember(fb, ib, obs, epsilon, u):
+    """Act on a new observation (checked) and remember it; negative on bad input."""
+    if check_observation(ib, obs) != NO_SPLIT:
+        return BAD_OBSERVATION
+    return remember_act(fb, ib, obs, -1, epsilon, u)
 
 
 @njit(cache=True)
@@ -81,7 +103,9 @@ def observe_remembered(fb, ib, reward, next_obs, terminated):
         return BAD_OBSERVATION
     if not np.isfinite(reward):
         return BAD_REWARD
-    return observe_unchecked(fb, ib, last_obs_view(fb, ib), ib[I_LAST_ACTION], reward, next_obs, terminated)
+    return observe_unchecked(
+        fb, ib, last_obs_view(fb, ib), ib[I_LAST_LEAF], ib[I_LAST_ACTION], reward, next_obs, terminated
+    )
 
 
 @njit(cache=True)
@@ -95,9 +119,8 @@ def observe_and_act(fb, ib, reward, next_obs, epsilon, u):
         return BAD_OBSERVATION
     if not np.isfinite(reward):
         return BAD_REWARD
-    last = last_obs_view(fb, ib)
-    status = observe_unchecked(fb, ib, last, ib[I_LAST_ACTION], reward, next_obs, False)
-    a = act(fb, ib, next_obs, epsilon, u)
-    last[:] = next_obs
-    ib[I_LAST_ACTION] = a
+    status = observe_unchecked(
+        fb, ib, last_obs_view(fb, ib), ib[I_LAST_LEAF], ib[I_LAST_ACTION], reward, next_obs, False
+    )
+    a = remember_act(fb, ib, next_obs, ib[I_NEXT_LEAF], epsilon, u)
     return a + SPLIT_FLAG if status != NO_SPLIT else a

@@ -1,0 +1,39 @@
+"""Environments; importing ``cqi`` registers them with Gymnasium.
+
+======================== ============ ========= ============= ===========
+id                       actions      hole      observation   past flag
+======================== ============ ========= ============= ===========
+cqi/RobotNav-v0          paper (4)    fixed     polar         no
+cqi/RobotNavA-v0         authors (3)  fixed     polar         no
+cqi/RobotNavB-v0         authors (3)  fixed     cartesian     yes
+cqi/RobotNavRandom-v0    paper (4)    random    polar         no
+======================== ============ ========= ============= ===========
+
+Any constructor argument can be overridden: ``gymnasium.make("cqi/RobotNav-v0",
+observation="cartesian")``. Without ``import cqi``, ``gymnasium.make("cqi:cqi/RobotNav-v0")``.
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from cqi.envs.robotnav import RobotNavEnv
+
+ENTRY_POINT = "cqi.envs.robotnav:RobotNavEnv"
+PRESETS = {
+    "cqi/RobotNav-v0": dict(action_set="paper", observation="polar", past_obstacle_flag=False, random_hole=False),
+    "cqi/RobotNavA-v0": dict(action_set="authors", observation="polar", past_obstacle_flag=False, random_hole=False),
+    "cqi/RobotNavB-v0": dict(action_set="authors", observation="cartesian", past_obstacle_flag=True, random_hole=False),
+    "cqi/RobotNavRandom-v0": dict(action_set="paper", observation="polar", past_obstacle_flag=False, random_hole=True),
+}
+
+
+def register_envs() -> None:
+    for env_id, kwargs in PRESETS.items():
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point=ENTRY_POINT, kwargs=kwargs)
+
+
+register_envs()
+
+__all__ = ["PRESETS", "RobotNavEnv", "register_envs"]
