@@ -119,7 +119,8 @@ def main() -> None:
     f, rnd, rk, g = (statistics.median(v) for v in (fused, random_, kept, generic))
     print(f"{ENV}, paper reward-optimised settings, {args.steps} steps per run, medians of {args.repeats}:")
     print(
-        f"fused CQI training:       {f / 1e6:6.2f} M steps/s ({1e9 / f:6.0f} ns/step; trees of {min(nodes)}-{max(nodes)} nodes)"
+        f"fused CQI training:       {f / 1e6:6.2f} M steps/s ({1e9 / f:6.0f} ns/step; "
+        f"trees of {min(nodes)}-{max(nodes)} nodes)"
     )
     print(f"fused random policy:      {rnd / 1e6:6.2f} M steps/s ({1e9 / rnd:6.0f} ns/step)")
     print(f"  the same, keeping books: {rk / 1e6:6.2f} M steps/s ({1e9 / rk:6.0f} ns/step)")

@@ -20,7 +20,10 @@ import gymnasium as gym
 
 import cqi
 from cqi.config import TrainConfig, add_arguments, cli_fields, flag, from_namespace
+from cqi.envs.reference import ShortestPath, TowardGoal
+from cqi.episodes import record_episode, save_frames
 from cqi.errors import PolicyFormatError
+from cqi.fused import robotnav_chain
 from cqi.learners.base import TreeLearner
 from cqi.schedules import LinearSchedule
 
@@ -110,19 +113,65 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"{run.algo} on {run.env}: {policy.n_nodes} nodes after {run.steps} steps ({trained - started:.1f} s); "
         f"evaluation at epsilon {run.eval_epsilon}: {describe(result)}"
     )
-    print(f"wrote {out / 'policy.json'} and {out / 'metrics.json'}")
+    written = [out / "policy.json", out / "metrics.json"]
+    if run.pictures:
+        written += save_pictures(policy, run.env, out, run.seed)
+    print("wrote " + ", ".join(str(p) for p in written))
+    return 0
+
+
+def save_pictures(policy: Any, env_id: str, out: Path, seed: int) -> list[Path]:
+    """episode.png and episode.gif of a greedy episode, if the environment can draw itself."""
+    try:
+        frames, reward, success = record_episode(policy, env_id, seed=seed)
+    except (gym.error.Error, ImportError, ValueError) as e:
+        print(f"no pictures: {e}")
+        return []
+    result = "reached the goal" if success else "did not reach the goal"
+    print(f"pictured episode (seed {seed}, no exploration): reward {reward:.0f}, {len(frames) - 1} steps, {result}")
+    return [save_frames(frames, out / "episode.png"), save_frames(frames, out / "episode.gif")]
+
+
+def load_any_policy(args: argparse.Namespace, env: gym.Env) -> Any:
+    """A policy file, or a reference policy by name (--policy toward|oracle)."""
+    if (args.policy_file is None) == (args.policy is None):
+        raise UsageError("give a policy file or --policy toward|oracle (one of them)")
+    if args.policy_file is not None:
+        return cqi.load_policy(args.policy_file)
+    chain = robotnav_chain(env)
+    if chain is None:
+        raise UsageError(f"--policy {args.policy} is a RobotNav reference; {args.env} is not RobotNav")
+    return TowardGoal() if args.policy == "toward" else ShortestPath.for_env(env)
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    policy = load_any_policy(args, make_env(args.env))
+    frames, reward, success = record_episode(
+        policy, args.env, seed=args.seed, epsilon=args.epsilon, max_steps=args.max_steps
+    )
+    path = save_frames(frames, args.out)
+    print(f"wrote {path}: {len(frames) - 1} steps, reward {reward:.0f}, {'success' if success else 'no success'}")
     return 0
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    policy = cqi.load_policy(args.policy)
     env = make_env(args.env, args.max_episode_steps)
+    policy = load_any_policy(args, env)
     result = cqi.evaluate(policy, env, steps=args.steps, epsilon=args.epsilon, seed=args.seed)
     if args.json:
         print(json.dumps({k: finite_or_none(v) for k, v in result.to_dict().items()}))
     else:
-        print(f"{args.policy} on {args.env}, {policy.n_nodes} nodes, epsilon {args.epsilon}: {describe(result)}")
+        name = args.policy_file or f"--policy {args.policy}"
+        size = f", {result.n_nodes} nodes" if result.n_nodes is not None else ""
+        print(f"{name} on {args.env}{size}, epsilon {args.epsilon}: {describe(result)}")
     return 0
+
+
+def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("policy_file", nargs="?", metavar="POLICY.json", help="policy file (JSON)")
+    parser.add_argument("--policy", choices=["toward", "oracle"], help="a RobotNav reference policy instead of a file")
+    parser.add_argument("--env", default=TrainConfig.env, help=f"Gymnasium environment id (default: {TrainConfig.env})")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the resets and exploration (default: 0)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -152,27 +201,29 @@ def build_parser() -> argparse.ArgumentParser:
     train.set_defaults(run=cmd_train)
 
     ev = sub.add_parser(
-        "eval",
-        help="evaluate a saved policy",
-        description="Evaluate a saved policy without learning.",
+        "eval", help="evaluate a saved or a reference policy", description="Evaluate a policy without learning."
     )
-    ev.add_argument("policy", help="policy file (JSON)")
-    ev.add_argument(
-        "--env",
-        default=TrainConfig.env,
-        help=f"Gymnasium environment id (default: {TrainConfig.env})",
-    )
+    add_policy_arguments(ev)
     ev.add_argument("--steps", type=int, default=50_000, help="evaluation steps (default: 50000)")
     ev.add_argument("--epsilon", type=float, default=0.05, help="exploration rate (default: 0.05)")
-    ev.add_argument("--seed", type=int, default=0, help="seed of the resets and exploration (default: 0)")
     ev.add_argument(
-        "--max-episode-steps",
-        type=int,
-        default=0,
-        help="cut episodes after this many steps (0: none added)",
+        "--max-episode-steps", type=int, default=0, help="cut episodes after this many steps (0: none added)"
     )
     ev.add_argument("--json", action="store_true", help="print the result as JSON")
     ev.set_defaults(run=cmd_eval)
+
+    render = sub.add_parser(
+        "render",
+        help="save one episode as a GIF or PNG",
+        description="Save one episode of a policy as an animated GIF (.gif) or as its last frame (.png).",
+    )
+    add_policy_arguments(render)
+    render.add_argument("--epsilon", type=float, default=0.0, help="exploration rate (default: 0)")
+    render.add_argument(
+        "--max-steps", type=int, default=200, help="end the episode after this many steps (default: 200)"
+    )
+    render.add_argument("--out", default="episode.gif", help="output file, .gif or .png (default: episode.gif)")
+    render.set_defaults(run=cmd_render)
     return parser
 
 

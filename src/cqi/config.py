@@ -93,8 +93,8 @@ def from_namespace(cls: type, args: argparse.Namespace, **overrides: Any) -> Any
 class TrainConfig:
     """What ``cqi train`` does, apart from the learner's hyperparameters."""
 
-    env: str = "CartPole-v1"
-    """Gymnasium environment id"""
+    env: str = "cqi/RobotNavA-v0"
+    """Gymnasium environment id (importing cqi registers the cqi/ ones)"""
     algo: str = "cqi"
     """learner: cqi or pyeatt"""
     steps: int = 500_000
@@ -115,3 +115,5 @@ class TrainConfig:
     """cut episodes after this many steps (0: the environment's own limit)"""
     out: str = "run"
     """directory for policy.json, metrics.json and pictures"""
+    pictures: bool = True
+    """save episode.png and episode.gif of one greedy episode when the environment can draw itself"""

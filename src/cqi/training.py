@@ -88,7 +88,7 @@ class GenericLoop:
         if action < 0:
             raise agent._transition_error(action, self.obs, None, None, self.obs)
         for i in range(last + 1):
-            next_obs, reward, terminated, truncated, info = step(action)
+            next_obs, reward, terminated, truncated, _ = step(action)
             ep_reward += reward
             if not (terminated or truncated or i == last):
                 code = observe_and_act(fb, ib, reward, next_obs, eps[i + 1], us[i + 1])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from functools import cache
 from typing import Any
@@ -38,7 +39,7 @@ def draw_world(hole: Sequence[float], trail: Sequence[tuple[float, float]], size
     _disc(frame, GOAL_X, GOAL_Y, GOAL_RADIUS, GOAL_COLOUR)
     _disc(frame, float(hole[0]), float(hole[1]), HOLE_RADIUS, HOLE_COLOUR)
     scale = size / WORLD
-    for (x0, y0), (x1, y1) in zip(trail, trail[1:], strict=False):
+    for (x0, y0), (x1, y1) in itertools.pairwise(trail):
         for t in np.linspace(0.0, 1.0, max(2, int(scale * np.hypot(x1 - x0, y1 - y0)))):
             px = int((x0 + t * (x1 - x0)) * scale)
             py = int((WORLD - (y0 + t * (y1 - y0))) * scale)

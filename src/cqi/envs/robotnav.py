@@ -7,7 +7,7 @@ class and the fused training loop (:mod:`cqi.fused`) both call them, so the two 
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -195,7 +195,7 @@ class RobotNavEnv(gym.Env):
     None) and ``is_success`` (True once the goal is reached).
     """
 
-    metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 8}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["human", "rgb_array"], "render_fps": 8}
 
     def __init__(
         self,

@@ -1,0 +1,51 @@
+"""Recording one episode of a policy as pictures: an animated GIF or a PNG."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from cqi.training import policy_actor
+
+
+def record_episode(
+    policy: Any, env_id: str, *, seed: int = 0, epsilon: float = 0.0, max_steps: int = 200, **env_kwargs: Any
+) -> tuple[list[np.ndarray], float, bool]:
+    """Frames of one episode (``render_mode="rgb_array"``), its reward and whether it succeeded.
+
+    Stops after ``max_steps`` steps so that a looping policy still gives a picture.
+    """
+    env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
+    rng = np.random.default_rng(seed)
+    act = policy_actor(policy, int(env.action_space.n))
+    obs, _ = env.reset(seed=seed)
+    frames = [env.render()]
+    total, success = 0.0, False
+    for _ in range(max_steps):
+        obs, reward, terminated, truncated, info = env.step(act(obs, epsilon, rng.random()))
+        total += float(reward)
+        frames.append(env.render())
+        if terminated or truncated:
+            success = bool(info.get("is_success", False))
+            break
+    env.close()
+    return frames, total, success
+
+
+def save_frames(frames: list[np.ndarray], path: str | os.PathLike[str], fps: int = 8) -> Path:
+    """``.gif``: the episode animated. ``.png``: its last frame (RobotNav draws the whole path)."""
+    from PIL import Image
+
+    out = Path(path)
+    images = [Image.fromarray(np.asarray(f, dtype=np.uint8)) for f in frames]
+    if out.suffix.lower() == ".gif":
+        images[0].save(out, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0)
+    elif out.suffix.lower() == ".png":
+        images[-1].save(out)
+    else:
+        raise ValueError(f"cannot save frames as {out.suffix or 'no suffix'!r}; use .gif or .png")
+    return out
