@@ -99,6 +99,15 @@ def rate_learn(env: gym.Env, steps: int, seed: int) -> tuple[float, int]:
     return steps / (time.perf_counter() - start), agent.n_nodes
 
 
+def rate_pyeatt(steps: int, seed: int) -> tuple[float, int]:
+    """The Pyeatt baseline with the paper's best setting, fused as well."""
+    env = gym.make(ENV)
+    agent = cqi.Pyeatt(env.observation_space, env.action_space, gamma=0.8, alpha=0.3, history_min_size=5000, seed=seed)
+    start = time.perf_counter()
+    agent.learn(env, steps)
+    return steps / (time.perf_counter() - start), agent.n_nodes
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=2_000_000)
@@ -108,15 +117,19 @@ def main() -> None:
     rate_learn(gym.make(ENV), 20_000, 0)  # compile (or load the cache)
     rate_random(20_000, 0)
     rate_random(20_000, 0, books=True)
-    fused, random_, kept, generic, nodes = [], [], [], [], []
+    rate_pyeatt(20_000, 0)
+    fused, random_, kept, generic, nodes, pm, pm_nodes = [], [], [], [], [], [], []
     for r in range(args.repeats):
         f, n = rate_learn(gym.make(ENV), args.steps, r)
         fused.append(f)
         nodes.append(n)
         random_.append(rate_random(args.steps, r))
         kept.append(rate_random(args.steps, r, books=True))
+        p, pn = rate_pyeatt(args.steps, r)
+        pm.append(p)
+        pm_nodes.append(pn)
         generic.append(rate_learn(gym.wrappers.TransformReward(gym.make(ENV), lambda x: x), args.generic_steps, r)[0])
-    f, rnd, rk, g = (statistics.median(v) for v in (fused, random_, kept, generic))
+    f, rnd, rk, g, p = (statistics.median(v) for v in (fused, random_, kept, generic, pm))
     print(f"{ENV}, paper reward-optimised settings, {args.steps} steps per run, medians of {args.repeats}:")
     print(
         f"fused CQI training:       {f / 1e6:6.2f} M steps/s ({1e9 / f:6.0f} ns/step; "
@@ -124,6 +137,10 @@ def main() -> None:
     )
     print(f"fused random policy:      {rnd / 1e6:6.2f} M steps/s ({1e9 / rnd:6.0f} ns/step)")
     print(f"  the same, keeping books: {rk / 1e6:6.2f} M steps/s ({1e9 / rk:6.0f} ns/step)")
+    print(
+        f"fused Pyeatt training:    {p / 1e6:6.2f} M steps/s ({1e9 / p:6.0f} ns/step; alpha 0.3, history 5000; "
+        f"trees of {min(pm_nodes)}-{max(pm_nodes)} nodes) = {f / p:.2f}x the time of CQI"
+    )
     print(f"generic Gymnasium loop:   {g / 1e3:6.0f} k steps/s ({1e9 / g:6.0f} ns/step, {args.generic_steps} steps)")
     print(
         f"fused CQI cost / random policy: {rnd / f:.2f}x (bare), {rk / f:.2f}x (keeping books); "

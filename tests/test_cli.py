@@ -135,3 +135,54 @@ def test_console_script_and_argparse_errors():
         text=True,
     )
     assert done.returncode == 2 and "invalid int value: 'many'" in done.stderr
+
+
+def test_train_pyeatt_and_algorithm_specific_flags(tmp_path, capsys):
+    out = tmp_path / "pm"
+    assert (
+        main(
+            [
+                "train",
+                "--env",
+                "cqi/RobotNavA-v0",
+                "--algo",
+                "pyeatt",
+                "--alpha",
+                "0.3",
+                "--history-min-size",
+                "2000",
+                "--steps",
+                "60000",
+                "--eval-steps",
+                "5000",
+                "--seed",
+                "0",
+                "--no-pictures",
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert (
+        metrics["config"]["learner"]["algorithm"] == "pyeatt"
+        and metrics["config"]["learner"]["history_min_size"] == 2000
+    )
+    assert metrics["n_nodes"] > 1
+    capsys.readouterr()
+    assert main(["train", "--algo", "pyeatt", "--num-splits", "3", "--out", str(tmp_path / "x")]) == 2
+    assert "--num-splits is a cqi setting; it does not apply to --algo pyeatt" in capsys.readouterr().err
+    assert main(["train", "--algo", "cqi", "--history-min-size", "10", "--out", str(tmp_path / "y")]) == 2
+    assert "--history-min-size is a pyeatt setting" in capsys.readouterr().err
+
+
+def test_train_on_robotnav_saves_pictures(tmp_path, capsys):
+    out = tmp_path / "nav"
+    assert main(["train", "--steps", "50000", "--eval-steps", "5000", "--seed", "1", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "cqi on cqi/RobotNavA-v0" in printed and "pictured episode (seed 1, no exploration)" in printed
+    assert (out / "episode.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "episode.gif").read_bytes()[:6] == b"GIF89a"
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert 0.0 <= metrics["success_rate"] <= 1.0

@@ -20,7 +20,9 @@ from cqi.envs.reference import ShortestPath, TowardGoal
 from cqi.fused import FusedLoop, robotnav_chain
 from cqi.training import GenericLoop, make_loop
 
-PAPER = dict(gamma=0.8, alpha=0.01, split_threshold_max=10.0, num_splits=3, visit_decay=0.999, split_threshold_decay=0.9999)
+PAPER = dict(
+    gamma=0.8, alpha=0.01, split_threshold_max=10.0, num_splits=3, visit_decay=0.999, split_threshold_decay=0.9999
+)
 R2 = math.sqrt(0.5)
 
 
@@ -40,7 +42,11 @@ def test_make_overrides_and_presets():
     assert base.observation == "cartesian" and base.action_set == "paper" and env.action_space.n == 4
     assert gym.make("cqi/RobotNavA-v0").action_space.n == 3
     b = gym.make("cqi/RobotNavB-v0").unwrapped
-    assert b.feature_names == ["x", "y", "hole_x", "hole_y", "past_hole"] and b.action_names == ["toward", "right", "left"]
+    assert b.feature_names == ["x", "y", "hole_x", "hole_y", "past_hole"] and b.action_names == [
+        "toward",
+        "right",
+        "left",
+    ]
     assert gym.make("cqi/RobotNavRandom-v0").unwrapped.random_hole
     with pytest.raises(ValueError, match="action_set must be"):
         cqi.envs.RobotNavEnv(action_set="nope")
@@ -54,7 +60,12 @@ def start(env_id="cqi/RobotNav-v0", agent=(1.0, 1.0), hole=None, **kw):
 
 
 def test_moves_are_one_unit_relative_to_the_goal_direction():
-    for action, expected in [(0, (1 + R2, 1 + R2)), (1, (1 - R2, 1 - R2)), (2, (1 + R2, 1 - R2)), (3, (1 - R2, 1 + R2))]:
+    for action, expected in [
+        (0, (1 + R2, 1 + R2)),
+        (1, (1 - R2, 1 - R2)),
+        (2, (1 + R2, 1 - R2)),
+        (3, (1 - R2, 1 + R2)),
+    ]:
         env, _, _ = start()
         _, reward, terminated, truncated, info = env.step(action)
         assert info["agent_pos"] == pytest.approx(expected)
@@ -183,14 +194,15 @@ def test_human_mode_opens_a_window_or_says_how_to_install_pygame(monkeypatch):
 # -- the fused loop ------------------------------------------------------------------------------
 
 
-def train_both(env_id, steps=60_000, max_episode_steps=None, **hyper):
+def train_both(env_id, steps=60_000, max_episode_steps=None, learner=cqi.CQI, **hyper):
     kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
     agents, snapshots, logs = [], [], []
     for wrap in (False, True):
         env = gym.make(env_id, **kwargs)
         if wrap:  # a wrapper the fused loop does not know: the generic loop runs
             env = gym.wrappers.TransformReward(env, lambda r: r)
-        agent = cqi.CQI(env.observation_space, env.action_space, seed=11, **{**PAPER, **hyper})
+        params = {**PAPER, **hyper} if learner is cqi.CQI else hyper
+        agent = learner(env.observation_space, env.action_space, seed=11, **params)
         assert isinstance(make_loop(agent, env, env.reset(seed=0)[0]), GenericLoop if wrap else FusedLoop)
         snaps, log = cqi.SplitSnapshots(), cqi.EpisodeLog()
         agent.learn(env, steps, callback=[snaps, log])
@@ -201,17 +213,21 @@ def train_both(env_id, steps=60_000, max_episode_steps=None, **hyper):
 
 
 @pytest.mark.parametrize(
-    ("env_id", "max_steps", "hyper"),
+    ("env_id", "max_steps", "learner", "hyper"),
     [
-        ("cqi/RobotNavA-v0", None, {}),
-        ("cqi/RobotNav-v0", 40, dict(alpha=0.1, split_threshold_max=1.0)),
-        ("cqi/RobotNavB-v0", None, dict(alpha=0.1, split_threshold_max=1.0, split_gain="leaf")),
-        ("cqi/RobotNavRandom-v0", 25, dict(alpha=0.2, split_threshold_max=0.5, split_gain="paper")),
+        ("cqi/RobotNavA-v0", None, cqi.CQI, {}),
+        ("cqi/RobotNav-v0", 40, cqi.CQI, dict(alpha=0.1, split_threshold_max=1.0)),
+        ("cqi/RobotNavB-v0", None, cqi.CQI, dict(alpha=0.1, split_threshold_max=1.0, split_gain="leaf")),
+        ("cqi/RobotNavRandom-v0", 25, cqi.CQI, dict(alpha=0.2, split_threshold_max=0.5, split_gain="paper")),
+        ("cqi/RobotNavA-v0", None, cqi.Pyeatt, dict(alpha=0.3, history_min_size=1000)),
+        ("cqi/RobotNavRandom-v0", 30, cqi.Pyeatt, dict(alpha=0.3, history_min_size=500)),
     ],
 )
-def test_fused_loop_equals_generic_loop(monkeypatch, env_id, max_steps, hyper):
+def test_fused_loop_equals_generic_loop(monkeypatch, env_id, max_steps, learner, hyper):
     monkeypatch.setattr(cqi.training, "CHUNK_STEPS", 4_096)
-    (fused, generic), (snaps_f, snaps_g), (log_f, log_g) = train_both(env_id, max_episode_steps=max_steps, **hyper)
+    (fused, generic), (snaps_f, snaps_g), (log_f, log_g) = train_both(
+        env_id, max_episode_steps=max_steps, learner=learner, **hyper
+    )
     assert fused.n_nodes > 3
     assert np.array_equal(fused._fb, generic._fb) and np.array_equal(fused._ib, generic._ib)
     assert fused.policy == generic.policy
@@ -219,9 +235,24 @@ def test_fused_loop_equals_generic_loop(monkeypatch, env_id, max_steps, hyper):
     assert log_f.rewards == log_g.rewards and log_f.lengths == log_g.lengths and log_f.end_steps == log_g.end_steps
     kwargs = {} if max_steps is None else {"max_episode_steps": max_steps}
     e_fused = cqi.evaluate(fused, gym.make(env_id, **kwargs), steps=20_000, seed=2)
-    e_generic = cqi.evaluate(fused, gym.wrappers.TransformReward(gym.make(env_id, **kwargs), lambda r: r), steps=20_000, seed=2)
+    e_generic = cqi.evaluate(
+        fused, gym.wrappers.TransformReward(gym.make(env_id, **kwargs), lambda r: r), steps=20_000, seed=2
+    )
     assert np.array_equal(e_fused.episode_rewards, e_generic.episode_rewards)
     assert e_fused == e_generic
+
+
+@pytest.mark.core
+@pytest.mark.parametrize("learner", [cqi.CQI, cqi.Pyeatt])
+def test_fused_equals_generic_briefly(monkeypatch, learner):
+    """A short run for the plain-Python suite (``NUMBA_DISABLE_JIT=1``), where the fused loop is
+    ordinary Python too."""
+    monkeypatch.setattr(cqi.training, "CHUNK_STEPS", 700)
+    hyper = dict(alpha=0.2, split_threshold_max=0.2) if learner is cqi.CQI else dict(alpha=0.3, history_min_size=300)
+    (fused, generic), _, (log_f, log_g) = train_both("cqi/RobotNav-v0", steps=3_000, learner=learner, **hyper)
+    assert fused.n_nodes > 1
+    assert np.array_equal(fused._fb, generic._fb) and np.array_equal(fused._ib, generic._ib)
+    assert log_f.rewards == log_g.rewards
 
 
 def test_fused_loop_leaves_the_environment_as_the_generic_loop_does():

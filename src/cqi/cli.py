@@ -27,7 +27,7 @@ from cqi.fused import robotnav_chain
 from cqi.learners.base import TreeLearner
 from cqi.schedules import LinearSchedule
 
-LEARNERS: dict[str, type[TreeLearner]] = {"cqi": cqi.CQI}
+LEARNERS: dict[str, type[TreeLearner]] = {"cqi": cqi.CQI, "pyeatt": cqi.Pyeatt}
 
 
 class UsageError(Exception):

@@ -147,6 +147,7 @@ class TreeLearner:
 
     algorithm: ClassVar[str]
     config_class: ClassVar[type]
+    tracks_visits: ClassVar[bool] = True  # whether the tree's visit frequencies mean anything
 
     def __init__(
         self,
@@ -360,7 +361,7 @@ class TreeLearner:
             right,
             q,
             action=action,
-            visits=t.visits[:n].copy(),
+            visits=t.visits[:n].copy() if self.tracks_visits else None,
             feature_names=self.feature_names,
             action_names=self.action_names,
             metadata={"algorithm": self.algorithm, "num_timesteps": self.num_timesteps},

@@ -12,6 +12,7 @@ import numpy as np
 from numba import njit
 
 from cqi.learners.cqi_kernels import ALGO_CQI, cqi_observe
+from cqi.learners.pyeatt_kernels import ALGO_PYEATT, pyeatt_observe
 from cqi.tree import (
     BAD_ALGORITHM,
     BAD_OBSERVATION,
@@ -43,6 +44,8 @@ def observe_unchecked(fb, ib, obs, obs_leaf, action, reward, next_obs, terminate
     the id of the node split, or NO_SPLIT."""
     if ib[I_ALGO] == ALGO_CQI:
         return cqi_observe(fb, ib, obs, obs_leaf, action, reward, next_obs, terminated)
+    if ib[I_ALGO] == ALGO_PYEATT:
+        return pyeatt_observe(fb, ib, obs, obs_leaf, action, reward, next_obs, terminated)
     return BAD_ALGORITHM
 
 
