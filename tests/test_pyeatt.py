@@ -5,11 +5,11 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 import pytest
-from mdps import ThresholdMDP, unit_spaces
 
 import cqi
 from cqi.learners.pyeatt_kernels import choose_split, pyeatt_views, regularized_beta, student_t_two_sided_p
 from cqi.tree import tree_views
+from mdps import ThresholdMDP, unit_spaces
 
 pytestmark = pytest.mark.core
 

@@ -94,7 +94,7 @@ def test_reaching_the_goal():
 
 
 def test_leaving_the_world():
-    env, obs, _ = start(agent=(0.5, 1.0))
+    env, _, _ = start(agent=(0.5, 1.0))
     _, reward, terminated, _, info = env.step(1)  # away from the goal: x becomes 0.5 - 8.5 / 11.67 < 0
     assert (reward, terminated, info["outcome"]) == (-100.0, True, "wall")
     assert info["agent_pos"][0] < 0
