@@ -23,6 +23,7 @@ from cqi.config import TrainConfig, add_arguments, cli_fields, flag, from_namesp
 from cqi.envs.reference import ShortestPath, TowardGoal
 from cqi.episodes import record_episode, save_frames
 from cqi.errors import PolicyFormatError
+from cqi.experiments.store import StoreError
 from cqi.fused import robotnav_chain
 from cqi.learners.base import TreeLearner
 from cqi.schedules import LinearSchedule
@@ -224,6 +225,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     render.add_argument("--out", default="episode.gif", help="output file, .gif or .png (default: episode.gif)")
     render.set_defaults(run=cmd_render)
+    from cqi.experiments.cli import add_commands as add_experiment_commands
+
+    add_experiment_commands(sub)
+    from cqi.cli_policy import add_commands
+
+    add_commands(sub)
     return parser
 
 
@@ -232,7 +239,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.run(args))
-    except (UsageError, PolicyFormatError, ValueError, OSError) as e:
+    except (UsageError, PolicyFormatError, ValueError, OSError, ImportError, StoreError) as e:
         print(f"cqi: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -241,4 +248,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    # ``python -m cqi.cli`` runs this file as __main__, apart from the ``cqi.cli`` module the
+    # commands import: run that module's main, so that they share one set of exception classes.
+    from cqi.cli import main as package_main
+
+    sys.exit(package_main())

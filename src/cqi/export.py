@@ -2,26 +2,46 @@
 
 ``node_label`` says what a node is in words (a branch's test, a leaf's action, optionally its Q
 values and visit frequency); the text and Graphviz exports lay those labels out, the Python
-export uses them as comments beside the exact tests.
+export uses them as comments beside the exact tests, and the matplotlib tree picture
+(:mod:`cqi.plots`) writes them in its boxes.
 """
 
 from __future__ import annotations
 
+import keyword
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from cqi.policy import TreePolicy
+
+# Okabe-Ito colours (distinguishable with the common colour-vision deficiencies), the light ones
+# first so that black text stays readable on small trees. Action ``a`` gets ``ACTION_COLOURS[a % 8]``.
+ACTION_COLOURS = ("#56b4e9", "#e69f00", "#009e73", "#f0e442", "#cc79a7", "#d55e00", "#0072b2", "#999999")
+BRANCH_COLOUR = "#ffffff"
+
+# CPython refuses source nested deeper than 100 blocks; the function body and its ``if``s use one each.
+MAX_PYTHON_DEPTH = 98
+
+
+def action_colour(action: int) -> str:
+    """The fixed colour of an action in every picture (DOT, PNG, partition, action map)."""
+    return ACTION_COLOURS[int(action) % len(ACTION_COLOURS)]
 
 
 def number(x: float, decimals: int) -> str:
     return f"{x:.{decimals}f}"
 
 
-def condition(policy: TreePolicy, node: int, *, left: bool, decimals: int = 3) -> str:
+def node_tag(node: int) -> str:
+    """How a node id is shown beside a label (``[3] ...``), so that ids can be given to the editing tools."""
+    return f"[{node}] "
+
+
+def condition(policy: TreePolicy, node: int, *, left: bool, decimals: int = 3, show_id: bool = False) -> str:
     """The test a branch applies, as seen from its left (``<``) or right (``>=``) child."""
     name = policy.feature_names[policy.feature[node]]
     op = "<" if left else ">="
-    return f"{name} {op} {number(policy.threshold[node], decimals)}"
+    return (node_tag(node) if show_id else "") + f"{name} {op} {number(policy.threshold[node], decimals)}"
 
 
 def node_label(
@@ -31,18 +51,33 @@ def node_label(
     show_q: bool = False,
     show_visits: bool = False,
     decimals: int = 3,
+    show_id: bool = False,
+    sep: str = " ",
 ) -> str:
     """A branch: its test (``x < t``). A leaf: ``action: NAME`` with, when asked, its Q values
-    and visit frequency."""
+    and visit frequency. ``sep`` joins those parts (a newline in pictures); ``show_id`` puts the
+    node id in front."""
     if policy.feature[node] >= 0:
-        label = condition(policy, node, left=True, decimals=decimals)
+        parts = [condition(policy, node, left=True, decimals=decimals, show_id=show_id)]
     else:
-        label = f"action: {policy.action_names[policy.action[node]]}"
+        parts = [(node_tag(node) if show_id else "") + f"action: {policy.action_names[policy.action[node]]}"]
         if show_q:
-            label += " q=[" + ", ".join(number(v, decimals) for v in policy.q[node]) + "]"
+            parts.append("q=[" + ", ".join(number(v, decimals) for v in policy.q[node]) + "]")
     if show_visits and policy.visits[node] == policy.visits[node]:
-        label += f" visits={number(policy.visits[node], decimals)}"
-    return label
+        parts.append(f"visits={number(policy.visits[node], decimals)}")
+    return sep.join(parts)
+
+
+def preorder(policy: TreePolicy) -> list[int]:
+    """Node ids root first, each left subtree before its right one (the reading order of ``to_text``)."""
+    order: list[int] = []
+    stack = [0]
+    while stack:
+        node = stack.pop()
+        order.append(node)
+        if policy.feature[node] >= 0:
+            stack += [int(policy.children_right[node]), int(policy.children_left[node])]
+    return order
 
 
 def to_text(
@@ -52,6 +87,7 @@ def to_text(
     show_visits: bool = False,
     decimals: int = 3,
     spacing: int = 3,
+    show_ids: bool = False,
 ) -> str:
     """The tree as indented text, in the style of scikit-learn's ``export_text``."""
     bar = "|" + " " * spacing
@@ -65,9 +101,107 @@ def to_text(
             stack.append((int(policy.children_left[node]), depth + 1, "node"))
             stack.append((node, depth, "left"))
         elif kind == "node":
-            lines.append(prefix + node_label(policy, node, show_q=show_q, show_visits=show_visits, decimals=decimals))
+            label = node_label(
+                policy, node, show_q=show_q, show_visits=show_visits, decimals=decimals, show_id=show_ids
+            )
+            lines.append(prefix + label)
         else:
-            lines.append(prefix + condition(policy, node, left=kind == "left", decimals=decimals))
+            lines.append(prefix + condition(policy, node, left=kind == "left", decimals=decimals, show_id=show_ids))
             if kind == "right":
                 stack.append((int(policy.children_right[node]), depth + 1, "node"))
+    return "\n".join(lines) + "\n"
+
+
+def dot_string(text: str) -> str:
+    """A DOT quoted string: line breaks of any kind become DOT's centred ``\\n``, other control
+    characters the replacement character, so that a name can never end the string or the line."""
+    escaped = text.replace("\\", "\\\\").replace('"', '\\"')
+    lines = ["".join(ch if ch.isprintable() else "\ufffd" for ch in line) for line in escaped.splitlines()]
+    return '"' + "\\n".join(lines) + '"'
+
+
+def to_dot(
+    policy: TreePolicy,
+    *,
+    show_q: bool = False,
+    show_visits: bool = False,
+    decimals: int = 3,
+    show_ids: bool = False,
+) -> str:
+    """Graphviz DOT source: branches as white boxes holding their test, leaves as rounded boxes
+    filled with their action's colour, edges labelled ``true`` (the test holds: left) and
+    ``false`` (right)."""
+    lines = [
+        "digraph policy {",
+        '  node [shape=box, style="filled", fillcolor="#ffffff", fontname="Helvetica"];',
+        '  edge [fontname="Helvetica"];',
+    ]
+    for node in preorder(policy):
+        label = node_label(
+            policy, node, show_q=show_q, show_visits=show_visits, decimals=decimals, show_id=show_ids, sep="\n"
+        )
+        if policy.feature[node] >= 0:
+            lines.append(f"  {node} [label={dot_string(label)}];")
+            lines.append(f'  {node} -> {policy.children_left[node]} [label="true"];')
+            lines.append(f'  {node} -> {policy.children_right[node]} [label="false"];')
+        else:
+            colour = action_colour(policy.action[node])
+            lines.append(f'  {node} [label={dot_string(label)}, style="rounded,filled", fillcolor="{colour}"];')
+    lines.append("}")
+    return "\n".join(lines) + "\n"
+
+
+def python_comment(text: str) -> str:
+    """``text`` made safe for a one-line comment: no character of it can end the comment (a name
+    read from a file must never become code)."""
+    return "".join(ch if ch.isprintable() else ch.encode("unicode_escape").decode("ascii") for ch in text)
+
+
+def check_function_name(name: str) -> str:
+    if not isinstance(name, str) or not name.isidentifier() or keyword.iskeyword(name):
+        raise ValueError(f"function_name must be a Python identifier (not a keyword), got {name!r}")
+    return name
+
+
+def to_python(policy: TreePolicy, function_name: str = "policy") -> str:
+    """The source of ``def function_name(obs) -> int``: the tree as nested ``if``s on the exact
+    thresholds (``repr`` of each float), node labels as comments.
+
+    The observation is first converted to Python floats (float64), the precision ``predict``
+    compares in, so the function returns exactly ``predict``'s action for every finite
+    observation. A NaN fails every ``<`` test and goes right (``predict`` refuses NaN).
+    """
+    name = check_function_name(function_name)
+    if policy.depth > MAX_PYTHON_DEPTH:
+        raise ValueError(
+            f"the tree is {policy.depth} levels deep; Python source nests at most {MAX_PYTHON_DEPTH} "
+            "levels, so this tree cannot be written as nested ifs (simplify() it, or use predict)"
+        )
+    actions = ", ".join(f"{a}: {n}" for a, n in enumerate(policy.action_names))
+    features = ", ".join(f"obs[{f}]: {n}" for f, n in enumerate(policy.feature_names))
+    lines = [
+        f"def {name}(obs):",
+        python_comment(
+            f"    # Decision-tree policy exported by cqi ({policy.n_nodes} nodes, {policy.n_leaves} leaves)."
+        ),
+        python_comment(f"    # Features {features}."),
+        python_comment(f"    # Returns the action index: {actions}."),
+        "    obs = [float(v) for v in obs]",
+    ]
+    stack: list[tuple[int, int, str]] = [(0, 1, "node")]
+    while stack:
+        node, depth, kind = stack.pop()
+        pad = "    " * depth
+        if kind == "else":
+            comment = condition(policy, node, left=False, show_id=True)
+            lines.append(f"{pad}else:  # {python_comment(comment)}")
+            stack.append((int(policy.children_right[node]), depth + 1, "node"))
+        elif policy.feature[node] >= 0:
+            test = f"obs[{policy.feature[node]}] < {float(policy.threshold[node])!r}"
+            lines.append(f"{pad}if {test}:  # {python_comment(node_label(policy, node, show_id=True))}")
+            stack.append((node, depth, "else"))
+            stack.append((int(policy.children_left[node]), depth + 1, "node"))
+        else:
+            label = python_comment(node_label(policy, node, show_id=True))
+            lines.append(f"{pad}return {int(policy.action[node])}  # {label}")
     return "\n".join(lines) + "\n"

@@ -24,18 +24,36 @@ OPTIONAL_KEYS = {"visits", "action"}
 MAX_NODES_IN_FILE = 10_000_000
 
 
+def shown(value: Any) -> str:
+    """A short description of a value read from a file, for error messages. Never fails: no
+    ``repr`` of containers (they may be nested deeper than ``repr`` can go) nor of huge ints
+    (Python refuses to print more than 4300 digits)."""
+    if isinstance(value, bool) or value is None or isinstance(value, float):
+        return repr(value)
+    if isinstance(value, int):
+        return repr(value) if value.bit_length() <= 64 else f"an integer of {value.bit_length()} bits"
+    if isinstance(value, str):
+        return repr(value[:40]) + ("..." if len(value) > 40 else "")
+    if isinstance(value, (list, dict)):
+        return f"a {'list' if isinstance(value, list) else 'JSON object'} of {len(value)} items"
+    return f"a {type(value).__name__}"
+
+
 def _int(value: Any, where: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        raise PolicyFormatError(f"{where} must be an integer, got {value!r:.60}")
+        raise PolicyFormatError(f"{where} must be an integer, got {shown(value)}")
     return value
 
 
 def _float(value: Any, where: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise PolicyFormatError(f"{where} must be a number, got {value!r:.60}")
-    out = float(value)
+        raise PolicyFormatError(f"{where} must be a number, got {shown(value)}")
+    try:
+        out = float(value)
+    except OverflowError:  # an int beyond the float range
+        out = math.inf
     if not math.isfinite(out):
-        raise PolicyFormatError(f"{where} must be finite, got {value!r}")
+        raise PolicyFormatError(f"{where} must be finite, got {shown(value)}")
     return out
 
 
@@ -50,10 +68,10 @@ def check_header(data: Any, fmt: str, version: int) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise PolicyFormatError(f"expected a JSON object, got {type(data).__name__}")
     if data.get("format") != fmt:
-        raise PolicyFormatError(f'"format" must be "{fmt}", got {data.get("format")!r:.60}')
+        raise PolicyFormatError(f'"format" must be "{fmt}", got {shown(data.get("format"))}')
     got = data.get("version")
     if isinstance(got, bool) or got != version:
-        raise PolicyFormatError(f'unsupported "version" {got!r:.60}; this cqi reads version {version}')
+        raise PolicyFormatError(f'unsupported "version" {shown(got)}; this cqi reads version {version}')
     return data
 
 
@@ -62,7 +80,7 @@ def policy_from_dict(data: Any) -> TreePolicy:
     check_header(data, FORMAT, VERSION)
     extra = set(data) - {"format", "version", "feature_names", "action_names", "nodes", "metadata"}
     if extra:
-        raise PolicyFormatError(f"unknown top-level keys {sorted(extra)}")
+        raise PolicyFormatError(f"unknown top-level keys {sorted(shown(k) for k in extra)}")
     metadata = data.get("metadata", {})
     if not isinstance(metadata, dict):
         raise PolicyFormatError('"metadata" must be an object')
@@ -79,7 +97,7 @@ def policy_from_dict(data: Any) -> TreePolicy:
     threshold = np.zeros(n)
     left = np.full(n, -1, dtype=np.int64)
     right = np.full(n, -1, dtype=np.int64)
-    q = np.zeros((n, n_actions))
+    leaf_q: dict[int, list[float]] = {}  # the Q matrix is allocated once the shape is known to be a tree's
     action = np.full(n, -1, dtype=np.int64)
     visits = np.full(n, np.nan)
     seen = np.zeros(n, dtype=bool)
@@ -89,7 +107,7 @@ def policy_from_dict(data: Any) -> TreePolicy:
             raise PolicyFormatError(f"{where} must be an object")
         i = _int(node.get("id"), f"{where}.id")
         if not 0 <= i < n or seen[i]:
-            raise PolicyFormatError(f"{where}.id {i} is out of range or repeated (ids are 0..{n - 1})")
+            raise PolicyFormatError(f"{where}.id {shown(i)} is out of range or repeated (ids are 0..{n - 1})")
         seen[i] = True
         keys = set(node)
         if "feature" in node:
@@ -97,13 +115,13 @@ def policy_from_dict(data: Any) -> TreePolicy:
                 raise PolicyFormatError(f"{where}: a branch has exactly keys {sorted(BRANCH_KEYS)} (+ visits)")
             f = _int(node["feature"], f"{where}.feature")
             if not 0 <= f < len(feature_names):
-                raise PolicyFormatError(f"{where}.feature {f} out of range for {len(feature_names)} features")
+                raise PolicyFormatError(f"{where}.feature {shown(f)} out of range for {len(feature_names)} features")
             feature[i] = f
             threshold[i] = _float(node["threshold"], f"{where}.threshold")
             for side, arr in (("left", left), ("right", right)):
                 child = _int(node[side], f"{where}.{side}")
                 if not 0 <= child < n:
-                    raise PolicyFormatError(f"{where}.{side} {child} is not a node id (0..{n - 1})")
+                    raise PolicyFormatError(f"{where}.{side} {shown(child)} is not a node id (0..{n - 1})")
                 arr[i] = child
         else:
             if not keys >= LEAF_KEYS or keys - LEAF_KEYS - OPTIONAL_KEYS:
@@ -111,16 +129,23 @@ def policy_from_dict(data: Any) -> TreePolicy:
             values = node["q"]
             if not isinstance(values, list) or len(values) != n_actions:
                 raise PolicyFormatError(f"{where}.q must be a list of {n_actions} numbers (one per action)")
-            q[i] = [_float(v, f"{where}.q") for v in values]
+            leaf_q[i] = [_float(v, f"{where}.q") for v in values]
             if "action" in node:
                 a = _int(node["action"], f"{where}.action")
                 if not 0 <= a < n_actions:
-                    raise PolicyFormatError(f"{where}.action {a} not in [0, {n_actions})")
+                    raise PolicyFormatError(f"{where}.action {shown(a)} not in [0, {n_actions})")
                 action[i] = a
             else:
-                action[i] = int(np.argmax(q[i]))
+                action[i] = int(np.argmax(leaf_q[i]))
         if "visits" in node:
             visits[i] = _float(node["visits"], f"{where}.visits")
+    if len(leaf_q) != n - len(leaf_q) + 1:
+        raise PolicyFormatError(
+            f"a binary tree with {n - len(leaf_q)} branches has {n - len(leaf_q) + 1} leaves, found {len(leaf_q)}"
+        )
+    q = np.zeros((n, n_actions))
+    for i, row in leaf_q.items():
+        q[i] = row
     return TreePolicy(
         feature,
         threshold,
@@ -144,7 +169,7 @@ def read_json(path: str | os.PathLike[str]) -> Any:
         raise PolicyFormatError(f"{path} is not UTF-8 text") from None
     try:
         return json.loads(text)
-    except (json.JSONDecodeError, RecursionError) as e:
+    except (ValueError, RecursionError) as e:  # ValueError: bad JSON, or an int of too many digits
         raise PolicyFormatError(f"{path} is not valid JSON: {str(e)[:120]}") from None
 
 

@@ -9,7 +9,8 @@ policy is frozen; after an edit the two may disagree, and ``action`` is what the
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -90,6 +91,7 @@ class TreePolicy:
             self.children_right,
             self.q,
             self.action,
+            self.visits,
         ):
             arr.flags.writeable = False
         self.exploration_rng = np.random.default_rng()
@@ -203,11 +205,221 @@ class TreePolicy:
 
         return policy_from_dict(data)
 
-    def to_text(self, *, show_q: bool = False, show_visits: bool = False, decimals: int = 3) -> str:
-        """The tree as indented text (scikit-learn ``export_text`` style)."""
+    def to_text(
+        self, *, show_q: bool = False, show_visits: bool = False, decimals: int = 3, show_ids: bool = False
+    ) -> str:
+        """The tree as indented text (scikit-learn ``export_text`` style). ``show_q`` and
+        ``show_visits`` add each leaf's Q values and visit frequency; ``show_ids`` puts each
+        node's id (``[3]``) in front, the ids the editing methods take."""
         from cqi.export import to_text
 
-        return to_text(self, show_q=show_q, show_visits=show_visits, decimals=decimals)
+        return to_text(self, show_q=show_q, show_visits=show_visits, decimals=decimals, show_ids=show_ids)
+
+    def to_dot(
+        self, *, show_q: bool = False, show_visits: bool = False, decimals: int = 3, show_ids: bool = False
+    ) -> str:
+        """Graphviz DOT source: branches show their test, edges are labelled ``true`` / ``false``,
+        leaves are coloured by action (``cqi.export.ACTION_COLOURS``). Needs no Graphviz."""
+        from cqi.export import to_dot
+
+        return to_dot(self, show_q=show_q, show_visits=show_visits, decimals=decimals, show_ids=show_ids)
+
+    def to_python(self, function_name: str = "policy") -> str:
+        """The source of a plain function ``function_name(obs) -> int`` (nested ``if``s on the
+        exact thresholds, node labels as comments) that returns exactly ``predict``'s action."""
+        from cqi.export import to_python
+
+        return to_python(self, function_name)
+
+    def draw(
+        self, *, show_q: bool = False, show_visits: bool = False, decimals: int = 3, show_ids: bool = False
+    ) -> Any:
+        """A ``graphviz.Source`` of ``to_dot``: shown inline in Jupyter, ``.render(...)`` writes
+        files. Needs the ``graphviz`` package (and Graphviz's ``dot`` program to render);
+        ``cqi.plots.plot_tree`` draws the tree with matplotlib alone."""
+        try:
+            import graphviz
+        except ImportError:
+            raise ImportError(
+                "TreePolicy.draw() needs the graphviz package: pip install 'cqi[graphviz]' "
+                "(or use cqi.plots.plot_tree, which needs only matplotlib)"
+            ) from None
+        return graphviz.Source(
+            self.to_dot(show_q=show_q, show_visits=show_visits, decimals=decimals, show_ids=show_ids)
+        )
+
+    # -- explaining -------------------------------------------------------------------------
+    def explain(self, observation: np.ndarray, *, decimals: int = 3) -> Explanation:
+        """Why the policy takes its action in ``observation``: every test on the path from the
+        root to the leaf, with the value it saw, and the leaf's action and Q values.
+        ``str()`` of the result is a readable multi-line explanation."""
+        from cqi.export import condition, node_label
+
+        obs = self._check_obs(observation, ndim=1)
+        steps = []
+        node = 0
+        while self.feature[node] >= 0:
+            f = int(self.feature[node])
+            left = bool(obs[f] < self.threshold[node])
+            nxt = int(self.children_left[node] if left else self.children_right[node])
+            steps.append(
+                Step(
+                    node=node,
+                    feature=f,
+                    feature_name=self.feature_names[f],
+                    value=float(obs[f]),
+                    threshold=float(self.threshold[node]),
+                    went_left=left,
+                    next_node=nxt,
+                    test=condition(self, node, left=left, decimals=decimals),
+                )
+            )
+            node = nxt
+        a = int(self.action[node])
+        visits = float(self.visits[node])
+        return Explanation(
+            steps=tuple(steps),
+            leaf=node,
+            action=a,
+            action_name=self.action_names[a],
+            q=tuple(float(v) for v in self.q[node]),
+            visits=visits if np.isfinite(visits) else None,
+            leaf_label=node_label(self, node, show_q=True, show_visits=True, decimals=decimals),
+        )
+
+    # -- editing ----------------------------------------------------------------------------
+    def action_index(self, action: int | str) -> int:
+        """The index of an action given by index or by name; ``ValueError`` naming the choices."""
+        choices = f"an index 0..{self.n_actions - 1} or a name ({', '.join(self.action_names)})"
+        if isinstance(action, str):
+            matches = [i for i, name in enumerate(self.action_names) if name == action]
+            if len(matches) != 1:
+                problem = "is not an action name" if not matches else "names more than one action"
+                raise ValueError(f"action {action!r} {problem}; give {choices}")
+            return matches[0]
+        from cqi.editing import as_index
+
+        index = as_index(action)
+        if index is None or not 0 <= index < self.n_actions:
+            raise ValueError(f"action {action!r} is not an action of this policy; give {choices}")
+        return index
+
+    def node_id(self, node: int, *, kind: str | None = None) -> int:
+        """``node`` checked to be one of this policy's node ids (and a ``"leaf"`` or a
+        ``"branch"`` when ``kind`` says so)."""
+        from cqi.editing import as_index
+
+        index = as_index(node)
+        hint = "see policy.to_text(show_ids=True) or cqi show POLICY.json --show-ids"
+        if index is None:
+            raise ValueError(f"a node is given by its integer id, got {node!r} ({hint})")
+        if not 0 <= index < self.n_nodes:
+            raise ValueError(f"node {index} does not exist: this policy has nodes 0..{self.n_nodes - 1} ({hint})")
+        is_leaf = self.feature[index] < 0
+        if kind == "leaf" and not is_leaf:
+            raise ValueError(
+                f"node {index} is a branch, not a leaf; only a leaf has an action "
+                f"(to replace its subtree by a leaf: with_leaf({index}, action), or cqi edit --replace {index}=ACTION)"
+            )
+        if kind == "branch" and is_leaf:
+            raise ValueError(f"node {index} is a leaf, not a branch; only a branch has a threshold ({hint})")
+        return index
+
+    def edited(
+        self,
+        *,
+        actions: Mapping[int, int | str] | None = None,
+        thresholds: Mapping[int, float] | None = None,
+        leaves: Mapping[int, int | str] | None = None,
+    ) -> TreePolicy:
+        """A new policy with several edits at once; every node id refers to *this* policy.
+
+        ``actions``: leaf -> its new action. ``thresholds``: branch -> its new (finite)
+        threshold. ``leaves``: node -> action; the node's whole subtree becomes one leaf with
+        that action (its Q values: the subtree's leaves' averaged with their visit frequencies
+        as weights, as ``simplify`` joins leaves; its visit frequency: the node's own). Actions
+        are indices or names. Removed nodes are dropped and the others renumbered, the root
+        staying 0 and the rest keeping their order. A node may not be edited and also lie in a
+        replaced subtree. The edits are appended to ``metadata["edits"]`` (node ids as they were
+        before the edit); this policy is not changed.
+        """
+        from cqi.editing import Draft, as_threshold
+
+        actions = {self.node_id(n, kind="leaf"): self.action_index(a) for n, a in (actions or {}).items()}
+        thresholds = {self.node_id(n, kind="branch"): as_threshold(t) for n, t in (thresholds or {}).items()}
+        leaves = {self.node_id(n): self.action_index(a) for n, a in (leaves or {}).items()}
+        draft = Draft(self)
+        removed: dict[int, int] = {}
+        for node in leaves:
+            for inner in draft.subtree(node):
+                if inner != node and inner in leaves:
+                    raise ValueError(f"node {inner} is inside the subtree replaced at node {node}; give only {node}")
+                removed[inner] = node
+        for node in [*actions, *thresholds]:
+            if node in removed:
+                raise ValueError(
+                    f"node {node} is edited but lies in the subtree replaced at node {removed[node]}; "
+                    "edit it or replace that subtree, not both"
+                )
+        log = []
+        for node, a in actions.items():
+            log.append(
+                dict(edit="set_action", node=node, old=self.action_names[self.action[node]], new=self.action_names[a])
+            )
+            draft.action[node] = a
+        for node, t in thresholds.items():
+            name = self.feature_names[self.feature[node]]
+            log.append(dict(edit="set_threshold", node=node, feature=name, old=float(self.threshold[node]), new=t))
+            draft.threshold[node] = t
+        for node, a in leaves.items():
+            size = len(draft.subtree(node))
+            log.append(dict(edit="replace", node=node, removed_nodes=size, new=self.action_names[a]))
+            draft.collapse(node, a)
+        return draft.build(0, log)
+
+    def with_action(self, node: int, action: int | str) -> TreePolicy:
+        """A new policy whose leaf ``node`` takes ``action`` (index or name); its Q values are kept."""
+        return self.edited(actions={node: action})
+
+    def with_threshold(self, node: int, threshold: float) -> TreePolicy:
+        """A new policy whose branch ``node`` tests against ``threshold`` (finite). A subtree the
+        new threshold makes unreachable stays until ``simplify()``."""
+        return self.edited(thresholds={node: threshold})
+
+    def with_leaf(self, node: int, action: int | str) -> TreePolicy:
+        """A new policy in which the subtree under ``node`` is one leaf taking ``action``."""
+        return self.edited(leaves={node: action})
+
+    def simplify(self) -> TreePolicy:
+        """A smaller policy that takes the same action in every state.
+
+        1. A branch whose one side no state can reach, given the thresholds above it on the same
+           feature, is replaced by its reachable side.
+        2. Bottom-up: the branches under a node that test the same feature as it (connected
+           through such tests) cut its region into intervals of that feature; neighbouring
+           intervals that end in leaves with the same action are joined into one leaf, and the
+           test between them is dropped. Two sibling leaves with the same action are the
+           simplest case; ``x < 1: A; else (x < 2: A; else B)`` becoming ``x < 2: A; else B`` is
+           another. The remaining tests keep their ids, thresholds and order of depth, so a tree
+           with nothing to join is returned unchanged.
+
+        A joined leaf's Q values are the joined leaves' averaged with their visit frequencies as
+        weights (the plain average when a frequency is unknown); the action, not Q, is what the
+        policy does. Visit frequencies are recomputed so that each node's stays the share of
+        its parent's visits. Nodes are renumbered (root 0, the others keeping their order).
+        Applying ``simplify`` again changes nothing. ``metadata["edits"][-1]`` records
+        ``nodes_before`` and ``nodes_after``.
+        """
+        from cqi.editing import Draft
+
+        draft = Draft(self)
+        root = draft.prune_unreachable()
+        for node in reversed(draft.subtree(root)):  # children before parents
+            if draft.feature[node] >= 0:
+                top = draft.join_intervals(node)
+                root = top if node == root else root
+        size = len(draft.subtree(root))
+        return draft.build(root, [dict(edit="simplify", nodes_before=self.n_nodes, nodes_after=size)])
 
     def __repr__(self) -> str:
         return f"TreePolicy(n_nodes={self.n_nodes}, n_features={self.n_features}, n_actions={self.n_actions})"
@@ -274,3 +486,54 @@ def validate_tree(p: TreePolicy) -> None:
         raise PolicyFormatError(
             f"node {int(np.flatnonzero(~seen)[0])} is not reachable from the root (a cycle or orphan)"
         )
+
+
+@dataclass(frozen=True)
+class Step:
+    """One test on the path of an observation: at branch ``node`` the observation's
+    ``feature_name`` was ``value``; ``went_left`` iff ``value < threshold``."""
+
+    node: int
+    feature: int
+    feature_name: str
+    value: float
+    threshold: float
+    went_left: bool
+    next_node: int
+    test: str  # the test that held, as the exports write it (``x < 0.500`` or ``x >= 0.500``)
+
+    @property
+    def side(self) -> str:
+        return "left" if self.went_left else "right"
+
+    def __str__(self) -> str:
+        value = f"{self.value:.6g}"
+        if (float(value) < self.threshold) != self.went_left:  # rounding would put it on the wrong side
+            value = repr(self.value)
+        seen = f"{self.feature_name} = {value}"
+        return f"node {self.node}: {self.test} ({seen}) -> {self.side} to node {self.next_node}"
+
+
+@dataclass(frozen=True)
+class Explanation:
+    """The decision of a policy in one observation (``TreePolicy.explain``)."""
+
+    steps: tuple[Step, ...]
+    leaf: int
+    action: int
+    action_name: str
+    q: tuple[float, ...]
+    visits: float | None
+    leaf_label: str  # the leaf as the exports write it, with Q values and visit frequency
+
+    @property
+    def path(self) -> list[int]:
+        """Node ids from the root to the leaf."""
+        return [s.node for s in self.steps] + [self.leaf]
+
+    def __str__(self) -> str:
+        tests = f"{len(self.steps)} test" + ("" if len(self.steps) == 1 else "s")
+        lines = [f"action {self.action} ({self.action_name}), chosen by leaf {self.leaf} after {tests}:"]
+        lines += [f"  {step}" for step in self.steps]
+        lines.append(f"  leaf {self.leaf}: {self.leaf_label}")
+        return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""The paper's experimental protocol: configurations, sweeps over them, results, the report."""

@@ -1,0 +1,197 @@
+"""Text, Graphviz DOT and Python exports of a TreePolicy: golden strings on a hand-made tree,
+the Python export's exactness, and names that try to break out of a label or a comment."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from cqi import TreePolicy
+from cqi.export import ACTION_COLOURS, action_colour
+
+pytestmark = pytest.mark.core
+
+
+def small_tree(**kwargs) -> TreePolicy:
+    """speed < 0.5 -> stop; else angle < 0.1 + 0.2 (not exactly 0.3) -> right, else left."""
+    args = dict(
+        feature=[0, -1, 1, -1, -1],
+        threshold=[0.5, 0.0, 0.1 + 0.2, 0.0, 0.0],
+        children_left=[1, -1, 3, -1, -1],
+        children_right=[2, -1, 4, -1, -1],
+        q=[[0, 0, 0], [1.0, 0.5, -0.25], [0, 0, 0], [0.1, 0.2, 0.3], [-1.5, 2.0, 0.0]],
+        visits=[1.0, 0.4, 0.6, 0.25, 0.75],
+        feature_names=["speed", "angle"],
+        action_names=["stop", "left", "right"],
+    )
+    return TreePolicy(**{**args, **kwargs})
+
+
+def run_python(source: str, name: str = "policy"):
+    namespace: dict = {}
+    exec(compile(source, "<policy>", "exec"), namespace)
+    return namespace[name]
+
+
+def test_text_golden():
+    assert small_tree().to_text() == (
+        "|--- speed < 0.500\n"
+        "|   |--- action: stop\n"
+        "|--- speed >= 0.500\n"
+        "|   |--- angle < 0.300\n"
+        "|   |   |--- action: right\n"
+        "|   |--- angle >= 0.300\n"
+        "|   |   |--- action: left\n"
+    )
+
+
+def test_text_with_q_visits_and_ids_golden():
+    assert small_tree().to_text(show_q=True, show_visits=True, decimals=2) == (
+        "|--- speed < 0.50\n"
+        "|   |--- action: stop q=[1.00, 0.50, -0.25] visits=0.40\n"
+        "|--- speed >= 0.50\n"
+        "|   |--- angle < 0.30\n"
+        "|   |   |--- action: right q=[0.10, 0.20, 0.30] visits=0.25\n"
+        "|   |--- angle >= 0.30\n"
+        "|   |   |--- action: left q=[-1.50, 2.00, 0.00] visits=0.75\n"
+    )
+    assert small_tree().to_text(show_ids=True) == (
+        "|--- [0] speed < 0.500\n"
+        "|   |--- [1] action: stop\n"
+        "|--- [0] speed >= 0.500\n"
+        "|   |--- [2] angle < 0.300\n"
+        "|   |   |--- [3] action: right\n"
+        "|   |--- [2] angle >= 0.300\n"
+        "|   |   |--- [4] action: left\n"
+    )
+
+
+def test_visits_are_left_out_when_unknown():
+    assert small_tree(visits=None).to_text(show_visits=True) == small_tree().to_text()
+
+
+def test_dot_golden():
+    assert small_tree().to_dot() == (
+        "digraph policy {\n"
+        '  node [shape=box, style="filled", fillcolor="#ffffff", fontname="Helvetica"];\n'
+        '  edge [fontname="Helvetica"];\n'
+        '  0 [label="speed < 0.500"];\n'
+        '  0 -> 1 [label="true"];\n'
+        '  0 -> 2 [label="false"];\n'
+        '  1 [label="action: stop", style="rounded,filled", fillcolor="#56b4e9"];\n'
+        '  2 [label="angle < 0.300"];\n'
+        '  2 -> 3 [label="true"];\n'
+        '  2 -> 4 [label="false"];\n'
+        '  3 [label="action: right", style="rounded,filled", fillcolor="#009e73"];\n'
+        '  4 [label="action: left", style="rounded,filled", fillcolor="#e69f00"];\n'
+        "}\n"
+    )
+
+
+def test_dot_with_q_visits_and_ids_golden():
+    assert small_tree().to_dot(show_q=True, show_visits=True, show_ids=True, decimals=1) == (
+        "digraph policy {\n"
+        '  node [shape=box, style="filled", fillcolor="#ffffff", fontname="Helvetica"];\n'
+        '  edge [fontname="Helvetica"];\n'
+        '  0 [label="[0] speed < 0.5\\nvisits=1.0"];\n'
+        '  0 -> 1 [label="true"];\n'
+        '  0 -> 2 [label="false"];\n'
+        '  1 [label="[1] action: stop\\nq=[1.0, 0.5, -0.2]\\nvisits=0.4", '
+        'style="rounded,filled", fillcolor="#56b4e9"];\n'
+        '  2 [label="[2] angle < 0.3\\nvisits=0.6"];\n'
+        '  2 -> 3 [label="true"];\n'
+        '  2 -> 4 [label="false"];\n'
+        '  3 [label="[3] action: right\\nq=[0.1, 0.2, 0.3]\\nvisits=0.2", '
+        'style="rounded,filled", fillcolor="#009e73"];\n'
+        '  4 [label="[4] action: left\\nq=[-1.5, 2.0, 0.0]\\nvisits=0.8", '
+        'style="rounded,filled", fillcolor="#e69f00"];\n'
+        "}\n"
+    )
+
+
+def test_python_golden():
+    assert small_tree().to_python("act") == (
+        "def act(obs):\n"
+        "    # Decision-tree policy exported by cqi (5 nodes, 3 leaves).\n"
+        "    # Features obs[0]: speed, obs[1]: angle.\n"
+        "    # Returns the action index: 0: stop, 1: left, 2: right.\n"
+        "    obs = [float(v) for v in obs]\n"
+        "    if obs[0] < 0.5:  # [0] speed < 0.500\n"
+        "        return 0  # [1] action: stop\n"
+        "    else:  # [0] speed >= 0.500\n"
+        "        if obs[1] < 0.30000000000000004:  # [2] angle < 0.300\n"
+        "            return 2  # [3] action: right\n"
+        "        else:  # [2] angle >= 0.300\n"
+        "            return 1  # [4] action: left\n"
+    )
+
+
+def test_python_is_exactly_predict_on_random_observations():
+    policy = small_tree()
+    act = run_python(policy.to_python())
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(-0.5, 1.5, size=(10_000, 2))
+    obs[:100, 1] = 0.3  # just below the threshold 0.30000000000000004: only an exact test gets these right
+    obs[100:200, 1] = 0.1 + 0.2  # exactly on it: goes right
+    obs[200:300] = obs[200:300].astype(np.float32)
+    expected, _ = policy.predict(obs)
+    assert [act(x) for x in obs] == expected.tolist()
+    assert act([0.7, 0.3]) == 2 and act(np.array([0.7, 0.1 + 0.2])) == 1
+
+
+def test_python_of_a_single_leaf_and_of_float32_thresholds():
+    leaf = TreePolicy([-1], [0.0], [-1], [-1], [[0.0, 1.0]], feature_names=["x"])
+    assert run_python(leaf.to_python())([123.0]) == 1
+    threshold = float(np.float32(0.1))  # 0.10000000149011612: float32 observations equal to it go right
+    policy = small_tree(threshold=[threshold, 0.0, 0.5, 0.0, 0.0])
+    act = run_python(policy.to_python())
+    obs = np.array([[np.float32(0.1), 0.0], [np.nextafter(threshold, 0.0), 0.0]])
+    assert [act(x) for x in obs] == policy.predict(obs)[0].tolist() == [2, 0]
+
+
+def test_names_cannot_escape_labels_or_comments():
+    names = ['quote"d\\back', "x\nraise SystemExit('injected')\r\u2028"]
+    policy = small_tree(feature_names=names, action_names=["a\n", "b\x00", 'c"'])
+    act = run_python(policy.to_python())  # the newline in a name stays inside its comment
+    assert act([0.7, 0.0]) == 2
+    assert "\nraise" not in policy.to_python() and "\\nraise" in policy.to_python()
+    dot = policy.to_dot()
+    assert 'label="quote\\"d\\\\back < 0.500"' in dot
+    assert all(line.endswith(("{", ";", "}")) for line in dot.splitlines())  # no name broke a line
+    assert all(line.replace('\\"', "").count('"') % 2 == 0 for line in dot.splitlines())
+
+
+def test_bad_function_names_and_too_deep_trees():
+    with pytest.raises(ValueError, match="function_name must be a Python identifier"):
+        small_tree().to_python("not a name")
+    with pytest.raises(ValueError, match="identifier"):
+        small_tree().to_python("class")
+    n = 120  # a chain 120 tests deep
+    feature = [0] * n + [-1] * (n + 1)
+    left = [n + i for i in range(n)] + [-1] * (n + 1)
+    right = [i + 1 for i in range(n - 1)] + [2 * n] + [-1] * (n + 1)
+    deep = TreePolicy(feature, np.arange(2 * n + 1, dtype=float), left, right, np.zeros((2 * n + 1, 2)))
+    assert deep.depth == n
+    with pytest.raises(ValueError, match="120 levels deep"):
+        deep.to_python()
+    assert deep.to_text().count("\n") == 3 * n + 1 and deep.to_dot().count("->") == 2 * n
+
+
+def test_action_colours_are_fixed_and_cycle():
+    assert action_colour(0) == ACTION_COLOURS[0] and action_colour(len(ACTION_COLOURS)) == ACTION_COLOURS[0]
+    assert len(set(ACTION_COLOURS)) == len(ACTION_COLOURS)
+
+
+def test_draw_returns_a_graphviz_source_or_says_how_to_install(monkeypatch):
+    try:
+        import graphviz
+    except ImportError:
+        graphviz = None
+    if graphviz is not None:
+        source = small_tree().draw(show_ids=True)
+        assert isinstance(source, graphviz.Source) and source.source == small_tree().to_dot(show_ids=True)
+    monkeypatch.setitem(sys.modules, "graphviz", None)  # import graphviz now fails
+    with pytest.raises(ImportError, match=r"pip install 'cqi\[graphviz\]'"):
+        small_tree().draw()
