@@ -10,6 +10,7 @@ drop_stale_cache()  # before any kernel module is imported
 
 from cqi import envs  # registers the cqi/ environments
 from cqi.callbacks import Callback, EpisodeLog, Progress, SplitSnapshots
+from cqi.checkpoints import load_learner
 from cqi.errors import PolicyFormatError
 from cqi.io import load_policy, save_policy
 from cqi.learners.cqi import CQI, CQIConfig
@@ -37,6 +38,7 @@ __all__ = [
     "TreePolicy",
     "envs",
     "evaluate",
+    "load_learner",
     "load_policy",
     "save_policy",
 ]

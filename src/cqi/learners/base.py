@@ -7,7 +7,9 @@ configuration; everything else, including the training loops, is common.
 from __future__ import annotations
 
 import dataclasses
+import os
 from collections.abc import Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import gymnasium as gym
@@ -148,6 +150,8 @@ class TreeLearner:
     algorithm: ClassVar[str]
     config_class: ClassVar[type]
     tracks_visits: ClassVar[bool] = True  # whether the tree's visit frequencies mean anything
+    dynamic_int_header: ClassVar[tuple[int, ...]] = ()  # learner header entries that change while learning
+    dynamic_float_header: ClassVar[tuple[int, ...]] = ()
 
     def __init__(
         self,
@@ -175,6 +179,25 @@ class TreeLearner:
 
     def _build_buffers(self) -> tuple[np.ndarray, np.ndarray]:  # pragma: no cover - interface
         raise NotImplementedError
+
+    def check_learner_state(self, fb: np.ndarray, ib: np.ndarray, n_nodes: int) -> None:  # pragma: no cover
+        """Raise ``PolicyFormatError`` unless the learner's own section of loaded buffers is sound."""
+        raise NotImplementedError
+
+    # -- files ------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """The whole learner state to one versioned file (see :mod:`cqi.checkpoints`);
+        ``type(self).load(path)`` resumes training exactly where it stopped."""
+        from cqi.checkpoints import save_learner
+
+        return save_learner(self, path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> TreeLearner:
+        """A learner saved by ``save``, validated; raises ``cqi.PolicyFormatError`` if malformed."""
+        from cqi.checkpoints import load_learner
+
+        return load_learner(path, expected=cls)
 
     # -- state ------------------------------------------------------------------------------
     @property

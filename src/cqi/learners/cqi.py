@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from cqi.errors import PolicyFormatError
 from cqi.learners.base import TreeLearner, check_int, check_real, root_box
 from cqi.learners.cqi_kernels import (
     ALGO_CQI,
@@ -83,6 +84,8 @@ class CQI(TreeLearner):
 
     algorithm = "cqi"
     config_class = CQIConfig
+    dynamic_int_header = (I_WARMUP_LEFT,)
+    dynamic_float_header = (F_SPLIT_THRESHOLD,)
 
     def __init__(
         self,
@@ -163,3 +166,31 @@ class CQI(TreeLearner):
     def warming_up(self) -> bool:
         """True while unbounded features still wait for their range (no split until then)."""
         return bool(self._ib[I_WARMUP_LEFT] > 0)
+
+    def check_learner_state(self, fb: np.ndarray, ib: np.ndarray, n_nodes: int) -> None:
+        c = self.config
+        fail = PolicyFormatError
+        if not 0 <= ib[I_WARMUP_LEFT] <= c.bounds_warmup_steps:
+            raise fail(f"learner state: {ib[I_WARMUP_LEFT]} warm-up steps left, more than {c.bounds_warmup_steps}")
+        h = fb[F_SPLIT_THRESHOLD]
+        if not (np.isfinite(h) and 0 <= h <= c.split_threshold_max):
+            raise fail(f"learner state: split threshold {h} is not in [0, split_threshold_max]")
+        cand = cqi_views(fb, ib)
+        fresh = cqi_views(self._fb, self._ib)
+        if not np.isin(cand.pending, (0, 1)).all() or np.any(cand.pending > fresh.pending):
+            raise fail("learner state: features waiting for bounds must be a subset of the unbounded ones")
+        if ib[I_WARMUP_LEFT] == 0 and cand.pending.any():
+            raise fail("learner state: features still wait for bounds after the warm-up")
+        used = (n_nodes + 1) // 2
+        values, q, visits, best = (
+            cand.cand_value[:used],
+            cand.cand_q[:used],
+            cand.cand_visits[:used],
+            cand.cand_max[:used],
+        )
+        if np.isinf(values).any() or not np.isfinite(q).all() or not np.isfinite(best).all():
+            raise fail("learner state: candidate values must be finite or NaN, their Q values finite")
+        if np.any((visits < 0) | (visits > 1)) or not np.array_equal(best, q.max(axis=3)):
+            raise fail("learner state: candidate visit frequencies must lie in [0, 1] and side maxima match their Q")
+        if np.isnan(cand.warm_low).any() or np.isnan(cand.warm_high).any():
+            raise fail("learner state: warm-up ranges must not hold NaN")

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import gymnasium as gym
 import numpy as np
 
+from cqi.errors import PolicyFormatError
 from cqi.learners.base import TreeLearner, check_int, check_real, root_box
 from cqi.learners.pyeatt_kernels import (
     ALGO_PYEATT,
@@ -16,6 +17,7 @@ from cqi.learners.pyeatt_kernels import (
     I_HISTORY,
     I_MAX_CANDIDATES,
     I_MIN_SIDE,
+    pyeatt_views,
     section_sizes,
 )
 from cqi.tree import allocate
@@ -147,3 +149,14 @@ class Pyeatt(TreeLearner):
         fb[F_DRIFT_RATIO] = c.drift_ratio
         fb[F_SIGNIFICANCE] = c.significance
         return fb, ib
+
+    def check_learner_state(self, fb: np.ndarray, ib: np.ndarray, n_nodes: int) -> None:
+        h = pyeatt_views(fb, ib)
+        used = (n_nodes + 1) // 2
+        lengths = h.hist_len[:used]
+        if np.any((lengths < 0) | (lengths >= self.config.history_min_size)):
+            raise PolicyFormatError(f"learner state: history lengths must lie in [0, {self.config.history_min_size})")
+        for slot in range(used):
+            k = int(lengths[slot])
+            if not (np.isfinite(h.hist_x[slot, :k]).all() and np.isfinite(h.hist_dq[slot, :k]).all()):
+                raise PolicyFormatError(f"learner state: the history of leaf slot {slot} holds non-finite values")
