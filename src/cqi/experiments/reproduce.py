@@ -174,13 +174,16 @@ class Reproduction:
         t1 = rows_by(done["table1"], "env", "setup")
         figure_files = self.write_figures(done, table1)
         compute = sum(r["metrics"]["seconds"] for rs in done.values() for r in rs)
+        times = [(r["started"], r["finished"]) for rs in done.values() for r in rs]
+        span = max(f for _, f in times) - min(s for s, _ in times) if times else 0.0
         scale = " (--quick: a scaled-down run)" if self.quick else ""
         lines = [
             f"# Reproduction of the CQI paper's experiments{scale}",
             "",
-            f"`cqi reproduce{' --quick' if self.quick else ''} --out {self.out}`: {seconds / 60:.1f} minutes of wall "
-            f"time on {os.cpu_count()} cores ({compute / 60:.1f} minutes of trial time), "
-            f"{sum(s.total for s in summaries.values())} trials, cqi {cqi.__version__}, "
+            f"`cqi reproduce{' --quick' if self.quick else ''} --out {self.out}`: "
+            f"{sum(s.total for s in summaries.values())} trials, which ran for {span / 60:.1f} minutes of wall time "
+            f"(first trial's start to last trial's end) on {os.cpu_count()} cores, {compute / 60:.1f} minutes of trial "
+            f"time; this invocation of the command took {seconds / 60:.1f} minutes. cqi {cqi.__version__}, "
             f"Python {platform.python_version()}, {datetime.date.today().isoformat()}."
             + (f" **{failed} trials did not finish; run the command again.**" if failed else ""),
             "",
@@ -352,6 +355,16 @@ class Reproduction:
                         f"{over_trials:.2f} over its Table 1 trials: with one trial per configuration, the best of "
                         "hundreds is partly luck (the winner's curse), so Table 1 also shows the paper's settings."
                     )
+        paper_cqi = t1.get((env_a, "CQI reward-optimised (paper's settings)"), [])
+        if paper_cqi:
+            typical = statistics.median(reward(r) for r in paper_cqi)
+            notes.append(
+                f"- At the paper's reward-optimised settings our typical run scores {typical:.2f} (median of trials), "
+                "about what the design's prototype of this specification measured (-19.39 +/- 0.60 on preset A), "
+                "yet below the paper's -18.59. We cannot trace the gap with what is at hand; the environment is "
+                "the likeliest place: our shortest-path oracle averages -12.89 where the design quotes about "
+                "-12.75 (`cqi eval --policy oracle --epsilon 0`), so our episodes run a little longer."
+            )
         target = PAPER_TABLE1["CQI reward-optimised"]["nodes"][0]
         sizes = {
             gain: statistics.mean(r["metrics"]["n_nodes"] for r in runs)
@@ -375,7 +388,7 @@ class Reproduction:
             "- With the paper's four actions (`cqi/RobotNav-v0`) greedy trees often loop: with gamma 0.8, wandering "
             "forever is worth -5 against about -4.7 for reaching the goal, a gap too small for small learning rates, "
             "so mean rewards there fall far below -100 while medians stay near the good runs'. The paper's numbers "
-            "are reproduced with the authors' three actions (preset A).",
+            "are approached with the authors' three actions (preset A) only.",
             "- The paper does not say how its size-optimised configuration was chosen; we take the smallest tree "
             f"among grid configurations whose reward is above {SUCCESS_REWARD:g} (ours: "
             f"{fmt_params(chosen['cqi_smallest_tree'], SEARCHED['cqi_smallest_tree'])}).",
