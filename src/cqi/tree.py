@@ -202,12 +202,6 @@ def leaf_of(feature, threshold, children_left, children_right, x):
     return node
 
 
-@njit(cache=True)
-def tree_leaf(fb, ib, x):
-    t = tree_views(fb, ib)
-    return leaf_of(t.feature, t.threshold, t.children_left, t.children_right, x)
-
-
 # Hot-path helpers index 2-D arrays by row instead of taking row views: every array view
 # created or passed in compiled code costs a reference-count update.
 
