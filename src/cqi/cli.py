@@ -128,8 +128,8 @@ def save_pictures(policy: Any, env_id: str, out: Path, seed: int) -> list[Path]:
     except (gym.error.Error, ImportError, ValueError) as e:
         print(f"no pictures: {e}")
         return []
-    result = "reached the goal" if success else "did not reach the goal"
-    print(f"pictured episode (seed {seed}, no exploration): reward {reward:.0f}, {len(frames) - 1} steps, {result}")
+    result = {True: ", reached the goal", False: ", did not reach the goal", None: ""}[success]
+    print(f"pictured episode (seed {seed}, no exploration): reward {reward:.0f}, {len(frames) - 1} steps{result}")
     return [save_frames(frames, out / "episode.png"), save_frames(frames, out / "episode.gif")]
 
 
@@ -151,7 +151,8 @@ def cmd_render(args: argparse.Namespace) -> int:
         policy, args.env, seed=args.seed, epsilon=args.epsilon, max_steps=args.max_steps
     )
     path = save_frames(frames, args.out)
-    print(f"wrote {path}: {len(frames) - 1} steps, reward {reward:.0f}, {'success' if success else 'no success'}")
+    outcome = {True: ", success", False: ", no success", None: ""}[success]
+    print(f"wrote {path}: {len(frames) - 1} steps, reward {reward:.0f}{outcome}")
     return 0
 
 

@@ -14,23 +14,27 @@ from cqi.training import policy_actor
 
 def record_episode(
     policy: Any, env_id: str, *, seed: int = 0, epsilon: float = 0.0, max_steps: int = 200, **env_kwargs: Any
-) -> tuple[list[np.ndarray], float, bool]:
-    """Frames of one episode (``render_mode="rgb_array"``), its reward and whether it succeeded.
+) -> tuple[list[np.ndarray], float, bool | None]:
+    """Frames of one episode (``render_mode="rgb_array"``), its reward and whether it succeeded
+    (None when the environment does not say: no ``info["is_success"]``).
 
     Stops after ``max_steps`` steps so that a looping policy still gives a picture.
     """
+    # Environments drawn with pygame (CartPole, ...) need no screen or sound for rgb_array frames.
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
     env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
     rng = np.random.default_rng(seed)
     act = policy_actor(policy, int(env.action_space.n))
     obs, _ = env.reset(seed=seed)
     frames = [env.render()]
-    total, success = 0.0, False
+    total, success = 0.0, None
     for _ in range(max_steps):
         obs, reward, terminated, truncated, info = env.step(act(obs, epsilon, rng.random()))
         total += float(reward)
         frames.append(env.render())
         if terminated or truncated:
-            success = bool(info.get("is_success", False))
+            success = None if info.get("is_success") is None else bool(info["is_success"])
             break
     env.close()
     return frames, total, success
