@@ -65,9 +65,10 @@ def test_invalid_hyperparameters_name_the_value(bad, message):
         cqi.CQI(*unit_spaces(), **bad)
 
 
-def test_constructor_defaults_match_the_config_record():
-    sig = inspect.signature(cqi.CQI.__init__)
-    for f in dataclasses.fields(cqi.CQIConfig):
+@pytest.mark.parametrize("cls", [cqi.CQI, cqi.Pyeatt])
+def test_constructor_defaults_match_the_config_record(cls):
+    sig = inspect.signature(cls.__init__)
+    for f in dataclasses.fields(cls.config_class):
         assert sig.parameters[f.name].default == f.default, f.name
 
 

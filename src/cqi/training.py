@@ -39,16 +39,17 @@ class EpisodeStats:
     end_steps: np.ndarray
 
 
-def check_env(agent: TreeLearner, env: gym.Env) -> None:
+def check_env(owner: TreeLearner | TreePolicy, env: gym.Env) -> None:
+    """The environment's spaces must match the learner's or the policy's features and actions."""
+    kind = "learner" if isinstance(owner, TreeLearner) else "policy"
     obs_space, act_space = env.observation_space, env.action_space
-    if not isinstance(obs_space, gym.spaces.Box) or obs_space.shape != (agent.n_features,):
+    if not isinstance(obs_space, gym.spaces.Box) or obs_space.shape != (owner.n_features,):
         raise ValueError(
-            f"the environment's observation space {obs_space} does not match the learner's "
-            f"({agent.n_features} features)"
+            f"the environment's observation space {obs_space} does not match the {kind}'s ({owner.n_features} features)"
         )
-    if not isinstance(act_space, gym.spaces.Discrete) or int(act_space.n) != agent.n_actions:
+    if not isinstance(act_space, gym.spaces.Discrete) or int(act_space.n) != owner.n_actions:
         raise ValueError(
-            f"the environment's action space {act_space} does not match the learner's ({agent.n_actions} actions)"
+            f"the environment's action space {act_space} does not match the {kind}'s ({owner.n_actions} actions)"
         )
 
 
@@ -249,7 +250,7 @@ def evaluate(
     eps = check_real("epsilon", epsilon, 0.0, 1.0)
     policy = policy_or_agent.policy if isinstance(policy_or_agent, TreeLearner) else policy_or_agent
     if isinstance(policy, TreePolicy):
-        check_env_for_policy(policy, env)
+        check_env(policy, env)
     env_seeds, explore_seed = np.random.SeedSequence(seed).spawn(2)
     env_seed = int(env_seeds.generate_state(1)[0])
     rng = np.random.Generator(np.random.PCG64(explore_seed))
@@ -277,18 +278,6 @@ def evaluate(
         done += len(us)
     n_nodes = policy.n_nodes if isinstance(policy, TreePolicy) else None
     return summarize(rewards, successes, n_nodes, n_steps, eps)
-
-
-def check_env_for_policy(policy: TreePolicy, env: gym.Env) -> None:
-    space = env.observation_space
-    if not isinstance(space, gym.spaces.Box) or space.shape != (policy.n_features,):
-        raise ValueError(
-            f"the environment's observation space {space} does not match the policy's {policy.n_features} features"
-        )
-    if not isinstance(env.action_space, gym.spaces.Discrete) or int(env.action_space.n) != policy.n_actions:
-        raise ValueError(
-            f"the environment's action space {env.action_space} does not match the policy's {policy.n_actions} actions"
-        )
 
 
 def policy_actor(policy: Any, n_actions: int) -> Any:
