@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import cqi
-from cqi.policy.fit import best_split, fit_tree
-from cqi.training.distill import distill, q_gap
+from cqi.tailor.distill import distill, q_gap
+from cqi.tailor.fit import best_split, fit_tree
 from cqi.training.keep_best import KeepBest
 
 pytestmark = pytest.mark.core

@@ -44,6 +44,6 @@ def test_no_import_circle_between_the_packages_parts():
 
     circles = sorted({tuple(sorted((a, b))) for a in edges for b in edges[a] if reaches(b, a)})
     assert not circles
-    assert {"cqi.core", "cqi.policy", "cqi.rules", "cqi.training", "cqi.learners", "cqi.cli"} <= set(edges) | {
-        b for v in edges.values() for b in v
-    }
+    assert {"cqi.core", "cqi.policy", "cqi.rules", "cqi.training", "cqi.learners", "cqi.tailor", "cqi.cli"} <= set(
+        edges
+    ) | {b for v in edges.values() for b in v}

@@ -8,7 +8,7 @@ import pytest
 import cqi
 from cqi.core.seeding import KEEP_BEST, env_seed
 from cqi.envs.making import EnvChoice
-from cqi.experiments.procedure import Procedure, restart_seed, run_procedure
+from cqi.tailor.procedure import Procedure, restart_seed, run_procedure
 from cqi.training.keep_best import KeepBest
 
 ENV = "cqi/RobotNavA-v0"
@@ -96,7 +96,7 @@ def test_bad_procedures_are_refused(field, value, message):
 def test_judges_cut_episodes_of_environments_without_a_limit():
     """RobotNav has no episode limit: a judge's greedy episode that loops is cut at 1,000 steps
     (and counts), while an environment's own limit or a given one is kept."""
-    from cqi.experiments.procedure import JUDGE_CAP, judge_limit
+    from cqi.tailor.procedure import JUDGE_CAP, judge_limit
 
     assert JUDGE_CAP == 1_000
     assert judge_limit(EnvChoice("cqi/RobotNav-v0"), 0) == 1_000
@@ -130,7 +130,7 @@ def test_a_tree_kept_within_the_budget_records_where_it_was_seen(monkeypatch):
     tree's restart and step (not the overall best's)."""
     import dataclasses
 
-    import cqi.experiments.procedure as procedure
+    import cqi.tailor.procedure as procedure
 
     real = procedure.distill
 

@@ -10,13 +10,13 @@ drop_stale_cache()  # before any kernel module is imported
 
 from cqi import envs  # registers the cqi/ environments
 from cqi.errors import PolicyFormatError
-from cqi.experiments.procedure import Outcome, Procedure, train
 from cqi.learners.base import load_learner
 from cqi.learners.cqi import CQI, CQIConfig
 from cqi.learners.pyeatt import Pyeatt, PyeattConfig
 from cqi.policy import TreePolicy, load_policy, save_policy
+from cqi.tailor.distill import Distillation, distill
+from cqi.tailor.procedure import Outcome, Procedure, train
 from cqi.training.callbacks import Callback, EpisodeLog, Progress, SplitSnapshots
-from cqi.training.distill import Distillation, distill
 from cqi.training.evaluation import evaluate
 from cqi.training.keep_best import KeepBest
 from cqi.training.records import Evaluation

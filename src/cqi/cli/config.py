@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
-from cqi.experiments.procedure import Procedure
+from cqi.tailor.procedure import Procedure
 
 
 @cache
@@ -105,7 +105,7 @@ def from_namespace(cls: type, args: argparse.Namespace, **overrides: Any) -> Any
 @dataclass(frozen=True)
 class TrainConfig(Procedure):
     """What ``cqi train`` does, apart from the learner's hyperparameters: how it trains (the
-    fields of :class:`cqi.experiments.procedure.Procedure`), where, and what it writes."""
+    fields of :class:`cqi.tailor.procedure.Procedure`), where, and what it writes."""
 
     env: str = "cqi/RobotNavA-v0"
     """Gymnasium environment id (importing cqi registers the cqi/ ones)"""

@@ -29,12 +29,12 @@ from cqi.core.seeding import resolve_seed
 from cqi.envs.making import EnvChoice, choose_env
 from cqi.envs.reference import ShortestPath, TowardGoal
 from cqi.envs.robotnav import RobotNavEnv
-from cqi.experiments.procedure import Outcome, Procedure, run_procedure
 from cqi.files import save_figure, write_text
 from cqi.learners.presets import Preset, preset_for
 from cqi.plots.curves import plot_learning_curve
 from cqi.plots.episodes import record_episode, save_frames
 from cqi.policy.io import load_policy, save_policy
+from cqi.tailor.procedure import Outcome, Procedure, run_procedure
 from cqi.training.callbacks import EpisodeLog
 from cqi.training.evaluation import evaluate
 from cqi.version import __version__

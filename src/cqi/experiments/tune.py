@@ -3,7 +3,7 @@ front of the two as the result (``cqi tune``).
 
 **A trial** is one point of the search space (:mod:`cqi.experiments.tune_space`) trained on
 ``seeds`` training seeds, one after the other, each by the training procedure
-(:func:`cqi.experiments.procedure.run_procedure`: ``steps`` steps of each of ``restarts``
+(:func:`cqi.tailor.procedure.run_procedure`: ``steps`` steps of each of ``restarts``
 learners, optionally keeping the best tree judged during training and distilling it; by default
 one plain run, exactly ``learner.learn``). After each seed's training the chosen tree is
 evaluated for ``eval_steps`` steps at ``eval_epsilon`` (default 0: greedy) without learning, on an
@@ -83,9 +83,9 @@ import optuna
 from optuna.trial import FrozenTrial, TrialState
 
 from cqi.envs.making import EnvChoice
-from cqi.experiments.procedure import Procedure, run_procedure
 from cqi.experiments.tune_space import PROCEDURE, PROCEDURE_ADDED_LATER, SearchSpace, is_plain, show_value
 from cqi.learners.base import learner_classes
+from cqi.tailor.procedure import Procedure, run_procedure
 from cqi.training.evaluation import evaluate
 
 DIRECTIONS = ("maximize", "minimize")

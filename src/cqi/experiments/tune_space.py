@@ -4,7 +4,7 @@ Each table maps a name to a :class:`Dim` (a range or a list of choices). A name 
 learner's config dataclass (``cqi.CQIConfig``, ``cqi.PyeattConfig``), passed to the learner as
 is, one of the exploration schedule's :data:`SCHEDULE` entries, or one of the training
 procedure's :data:`PROCEDURE` settings (restarts, keep-best, distillation; see
-:mod:`cqi.experiments.procedure`), which no table searches by default. To search a new
+:mod:`cqi.tailor.procedure`), which no table searches by default. To search a new
 hyperparameter, add a line to its table, for example::
 
     "split_gain": Dim("categorical", choices=("policy", "leaf"), doc="reading of the split gain"),
@@ -41,7 +41,7 @@ SCHEDULE_DOCS = {
     "epsilon_fraction": "share of the training steps over which exploration decays (the paper: 0.2)",
 }
 
-#: The training procedure's settings beyond one run (:class:`cqi.experiments.procedure.Procedure`),
+#: The training procedure's settings beyond one run (:class:`cqi.tailor.procedure.Procedure`),
 #: with their values when neither searched nor fixed: one plain run, as the paper trains.
 PROCEDURE: dict[str, Any] = {
     "restarts": 1, "keep_best": False, "select_steps": 20_000, "select_epsilon": 0.0, "distill_leaves": 0,
@@ -283,8 +283,8 @@ def is_plain(procedure: Mapping[str, Any]) -> bool:
 
 
 def check_procedure(algo: str, procedure: Mapping[str, Any]) -> None:
-    """``procedure`` makes a valid :class:`~cqi.experiments.procedure.Procedure` (else a ValueError)."""
-    from cqi.experiments.procedure import Procedure
+    """``procedure`` makes a valid :class:`~cqi.tailor.procedure.Procedure` (else a ValueError)."""
+    from cqi.tailor.procedure import Procedure
 
     if not isinstance(procedure["keep_best"], bool):
         raise ValueError(f"keep_best must be true or false, got {procedure['keep_best']!r}")

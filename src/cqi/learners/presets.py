@@ -3,7 +3,7 @@
 A *preset* is a named table of ``cqi/configs/presets.toml`` (shipped in the package): the
 environment it was made for, the learner and its hyperparameters (``params``), the training
 length and exploration schedule, optionally the procedure beyond one run (``procedure``:
-restarts, keep-best, distillation; see :mod:`cqi.experiments.procedure`), the command that
+restarts, keep-best, distillation; see :mod:`cqi.tailor.procedure`), the command that
 produced it (``made_by``) and what it measured (``measured``). The preset named after an
 environment id is that environment's default (``"CartPole-v1"``; another learner's default
 adds ``/pyeatt``).
@@ -163,7 +163,7 @@ PROBABILITY_SETTINGS = ("epsilon_start", "epsilon_end", "select_epsilon")
 
 def setting_problem(name: str, value: Any) -> str | None:
     """What is wrong with the value of a training-procedure setting ("must be ..., got ..."), or
-    None; the one rule for presets and ``cqi.experiments.procedure.Procedure``."""
+    None; the one rule for presets and ``cqi.tailor.procedure.Procedure``."""
     if name in WHOLE_SETTINGS:
         low = WHOLE_SETTINGS[name]
         ok, wanted = is_real(value) and isinstance(value, int) and value >= low, f"a whole number >= {low}"

@@ -2,7 +2,7 @@
 
 CQI only ever adds nodes; early splits made while exploration was mostly random stay forever.
 ``distill`` rebuilds instead: it fits a tree of at most ``max_leaves`` leaves (CART, best first,
-:mod:`cqi.policy.fit`) to the teacher's greedy actions on the states the teacher visits, then,
+:mod:`cqi.tailor.fit`) to the teacher's greedy actions on the states the teacher visits, then,
 round after round, on the states the *student* visits too, labelled by the teacher (DAgger,
 Ross et al. 2011), and keeps the round whose student does best on separate validation episodes.
 No neural network is involved: the teacher is the learnt tree. Each state may be weighted by
@@ -24,8 +24,8 @@ import numpy as np
 
 from cqi.core.checks import check_int, check_real, check_seed
 from cqi.core.seeding import DISTILL_ROLLOUT, DISTILL_VALIDATE, env_seed, resolve_seed, stream
-from cqi.policy.fit import fit_tree
 from cqi.policy.tree_policy import TreePolicy, leaves_of
+from cqi.tailor.fit import fit_tree
 from cqi.training.evaluation import evaluate
 
 

@@ -34,7 +34,7 @@ from cqi.envs.making import EnvChoice
 from cqi.learners.base import TreeLearner, learner_classes
 from cqi.learners.presets import PROBABILITY_SETTINGS, WHOLE_SETTINGS, Preset, preset_for, setting_problem
 from cqi.policy.tree_policy import TreePolicy
-from cqi.training.distill import Distillation, distill
+from cqi.tailor.distill import Distillation, distill
 from cqi.training.keep_best import KeepBest
 from cqi.training.schedules import LinearSchedule
 
