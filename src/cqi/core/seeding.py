@@ -16,6 +16,8 @@ using one never shifts another:
 ``KEEP_BEST``         the seed of the episodes ``KeepBest`` judges policies on
 ``RESTART``           the seeds of a procedure's restarts 1, 2, ... (restart 0 takes the seed itself)
 ``DERIVE_PROBE``      the random steps that derived settings are measured on
+``JUDGE_EXPLORE``     the exploration draws of a ``Judge``'s episodes (``cqi.training.judge``)
+``REFINE``            the episode seeds and the search draws of ``cqi.refine``
 ====================  =========================================================================
 
 No seed (``None``) means fresh entropy from the operating system; the integer drawn is kept
@@ -41,6 +43,8 @@ DISTILL_VALIDATE = 6
 KEEP_BEST = 7
 RESTART = 8
 DERIVE_PROBE = 9
+JUDGE_EXPLORE = 10
+REFINE = 11
 
 
 def resolve_seed(seed: int | None) -> int:

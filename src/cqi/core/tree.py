@@ -150,15 +150,22 @@ def allocate(
 
 
 @njit(cache=True)
-def leaf_of(feature, threshold, children_left, children_right, x):
-    """The leaf a state reaches: left iff ``x[feature] < threshold``."""
-    node = 0
+def leaf_from(feature, threshold, children_left, children_right, root, x):
+    """The leaf a state reaches from node ``root``: left iff ``x[feature] < threshold`` (the one
+    routing rule; several trees packed into one set of arrays each start at their own root)."""
+    node = root
     while feature[node] >= 0:
         if x[feature[node]] < threshold[node]:
             node = children_left[node]
         else:
             node = children_right[node]
     return node
+
+
+@njit(cache=True)
+def leaf_of(feature, threshold, children_left, children_right, x):
+    """The leaf a state reaches (from the root, node 0)."""
+    return leaf_from(feature, threshold, children_left, children_right, 0, x)
 
 
 # Hot-path helpers index 2-D arrays by row instead of taking row views: every array view

@@ -622,7 +622,7 @@ def _terminate(*_: object) -> None:
 def job_main(settings: TuneSettings, job: int, results: Any, deadline: float | None) -> None:
     """A spawned job process: SIGINT ignored (the terminal's Ctrl-C is the driver's to handle),
     SIGTERM ends the job as an interruption; errors go back to the driver as one line."""
-    from cqi.experiments.sweep import worker_setup
+    from cqi.core.processes import worker_setup
 
     worker_setup()
     signal.signal(signal.SIGTERM, _terminate)
@@ -718,7 +718,7 @@ def run_in_processes(
 ) -> list[str]:
     """``settings.jobs`` spawned processes on the study; Ctrl-C here ends them (SIGTERM: each
     marks its running trial FAIL and queues it again) and propagates."""
-    from cqi.experiments.sweep import sigint_blocked, sigint_ignored
+    from cqi.core.processes import sigint_blocked, sigint_ignored
 
     context = multiprocessing.get_context("spawn")
     results = context.Queue()

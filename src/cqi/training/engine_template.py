@@ -12,7 +12,9 @@ Every name below (including the imported ones) is what a generated module sees.
 
 from __future__ import annotations
 
-from cqi.core.tree import I_N_NODES, I_STEPS
+from numba import prange
+
+from cqi.core.tree import I_N_NODES, I_STEPS, explore_action, leaf_from
 from cqi.core.views import borrowed
 from cqi.envs.compiled import RUNNING, SUCCEEDED
 from cqi.policy.tree_policy import policy_act
@@ -154,3 +156,72 @@ def random_chunk(params, state, rng, obs, n_actions, us, loop_f, loop_i, ep_rewa
                 return i + 1
             env_reset(state, params, rng, obs)
     return us.shape[0]
+
+
+def judge_episodes(
+    params, starts, start_obs, feature, threshold, children_left, children_right, action, roots, n_actions,
+    epsilon, us, max_steps, returns, lengths, success,
+):  # fmt: skip
+    """Every tree (packed: tree ``t`` starts at node ``roots[t]``, children indices global) on
+    every episode (episode ``e`` starts from state ``starts[e]``, observed as ``start_obs[e]``),
+    each episode run to its end or ``max_steps`` steps; epsilon-greedy from ``us[e, step]`` when
+    ``epsilon > 0``. Writes each (tree, episode)'s return, length and success. The pairs run in
+    parallel (numba's threads), each on its own copy of the state: the result does not depend on
+    the number of threads."""
+    # Borrowed views (no reference counts): every thread passes these to every step, and atomic
+    # count updates on shared arrays would make the threads fight over their cache lines.
+    params, feature, threshold = borrowed(params), borrowed(feature), borrowed(threshold)
+    children_left, children_right, action = borrowed(children_left), borrowed(children_right), borrowed(action)
+    n_episodes = starts.shape[0]
+    for job in prange(roots.shape[0] * n_episodes):
+        t = job // n_episodes
+        e = job - t * n_episodes
+        own_state = starts[e].copy()
+        own_obs = start_obs[e].copy()
+        state, obs = borrowed(own_state), borrowed(own_obs)
+        root = roots[t]
+        total = 0.0
+        outcome = RUNNING
+        steps = 0
+        while steps < max_steps:
+            a = action[leaf_from(feature, threshold, children_left, children_right, root, obs)]
+            if epsilon > 0.0:
+                explored = explore_action(epsilon, us[e, steps], n_actions)
+                if explored >= 0:
+                    a = explored
+            reward, outcome = env_step(state, params, a, obs)
+            total += reward
+            steps += 1
+            if outcome != RUNNING:
+                break
+        returns[t, e] = total
+        lengths[t, e] = steps
+        success[t, e] = outcome == SUCCEEDED
+
+
+def trace_episodes(
+    params, starts, start_obs, feature, threshold, children_left, children_right, action, n_actions,
+    epsilon, us, max_steps, out_obs,
+):  # fmt: skip
+    """The observations one tree meets, episode after episode (as ``judge_episodes`` runs them),
+    written into ``out_obs`` until it is full; returns how many were written."""
+    params = borrowed(params)
+    k = 0
+    for e in range(starts.shape[0]):
+        own_state = starts[e].copy()
+        own_obs = start_obs[e].copy()
+        state, obs = borrowed(own_state), borrowed(own_obs)
+        steps = 0
+        while steps < max_steps and k < out_obs.shape[0]:
+            out_obs[k, :] = obs
+            k += 1
+            a = action[leaf_from(feature, threshold, children_left, children_right, 0, obs)]
+            if epsilon > 0.0:
+                explored = explore_action(epsilon, us[e, steps], n_actions)
+                if explored >= 0:
+                    a = explored
+            reward, outcome = env_step(state, params, a, obs)
+            steps += 1
+            if outcome != RUNNING:
+                break
+    return k

@@ -14,12 +14,17 @@ from cqi.core.observations import as_observation, as_reward
 from cqi.core.seeding import EVAL_ENV, EVAL_EXPLORE, env_seed, resolve_seed, stream
 from cqi.core.tree import explore_action
 from cqi.policy.tree_policy import TreePolicy, policy_act
-from cqi.training.fused import fused_evaluation
+from cqi.training.fused import find_chain, fused_evaluation
 from cqi.training.loop import CHUNK_STEPS, check_env
-from cqi.training.records import Evaluation, success_of, summarize
+from cqi.training.records import EpisodeTally, Evaluation, success_of, summarize
 
 if TYPE_CHECKING:
     from cqi.learners.base import TreeLearner
+
+
+ENGINES = ("auto", "compiled", "python")
+MAX_STEPS = 10**9
+"""The most steps one ``evaluate`` call takes (a billion: about four minutes compiled, hours in Python)."""
 
 
 def evaluate(
@@ -30,6 +35,7 @@ def evaluate(
     epsilon: float = 0.05,
     seed: int | None = None,
     progress_bar: bool = False,
+    engine: str = "auto",
 ) -> Evaluation:
     """Run a policy for ``steps`` environment steps without learning, epsilon-greedy.
 
@@ -39,23 +45,38 @@ def evaluate(
     evaluation's own streams (:mod:`cqi.core.seeding`); None draws a fresh seed, which the
     result records. Rewards are per completed episode (see :class:`Evaluation` for the one
     still running at the end).
+
+    ``engine``: ``"compiled"`` runs the whole evaluation in one compiled loop (a tree on an
+    environment with compiled dynamics, :mod:`cqi.envs.compiled`; a ValueError says why when it
+    cannot), ``"python"`` steps the environment from Python, ``"auto"`` (the default) the compiled
+    loop when it can. Both give the same ``Evaluation``, every field, bit for bit. Memory stays
+    that of one chunk of steps plus 9 bytes per completed episode; ``steps`` is at most
+    :data:`MAX_STEPS`.
     """
-    n_steps = check_int("steps", steps, 1)
+    n_steps = check_int("steps", steps, 1, MAX_STEPS)
     eps = check_real("epsilon", epsilon, 0.0, 1.0)
+    if engine not in ENGINES:
+        raise ValueError(f"engine must be one of {', '.join(map(repr, ENGINES))}, got {engine!r}")
     seed = resolve_seed(check_seed(seed))
     frozen = getattr(policy_or_agent, "policy", None)  # a learner's current tree
     policy = frozen if isinstance(frozen, TreePolicy) else policy_or_agent
     if isinstance(policy, TreePolicy):
         check_env(policy, env)
+    if engine == "compiled" and not isinstance(policy, TreePolicy):
+        raise ValueError(
+            f"engine='compiled' evaluates a TreePolicy or a learner, not a {type(policy).__name__}; "
+            "use engine='python' or 'auto'"
+        )
     rng = stream(seed, EVAL_EXPLORE)
     obs, _ = env.reset(seed=env_seed(seed, EVAL_ENV))
+    chain, why = find_chain(env) if engine != "python" else (None, "")  # (the dynamics read the state reset drew)
+    if engine == "compiled" and chain is None:
+        raise ValueError(f"engine='compiled' cannot run on this environment: {why}; use engine='python' or 'auto'")
     with tqdm(total=n_steps, unit="step", unit_scale=True, disable=not progress_bar, desc="evaluate") as bar:
-        fused = fused_evaluation(policy, env, obs, n_steps, eps, rng, CHUNK_STEPS, seed, bar.update)
-        if fused is not None:
-            return fused
+        if chain is not None and isinstance(policy, TreePolicy):
+            return fused_evaluation(policy, chain, obs, n_steps, eps, rng, CHUNK_STEPS, seed, bar.update)
         act = policy_actor(policy, int(env.action_space.n))
-        rewards: list[float] = []
-        successes: list[bool | None] = []
+        tally = EpisodeTally()
         ep_reward, ep_steps = 0.0, 0
         done = 0
         while done < n_steps:
@@ -65,14 +86,13 @@ def evaluate(
                 ep_reward += as_reward(reward)
                 ep_steps += 1
                 if terminated or truncated:
-                    rewards.append(ep_reward)
-                    successes.append(success_of(info))
+                    tally.add(ep_reward, success_of(info))
                     ep_reward, ep_steps = 0.0, 0
                     obs, _ = env.reset()
             done += len(us)
             bar.update(len(us))
     n_nodes = policy.n_nodes if isinstance(policy, TreePolicy) else None
-    return summarize(rewards, successes, n_nodes, n_steps, eps, seed=seed, unfinished_steps=ep_steps)
+    return summarize(tally, n_nodes, n_steps, eps, seed=seed, unfinished_steps=ep_steps)
 
 
 def policy_actor(policy: Any, n_actions: int) -> Any:

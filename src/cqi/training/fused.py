@@ -38,7 +38,7 @@ from cqi.training.engine_template import (
     SPLIT_EVENT,
 )
 from cqi.training.engines import engine_for
-from cqi.training.records import EpisodeStats, Evaluation, summarize
+from cqi.training.records import EpisodeStats, EpisodeTally, Evaluation, summarize
 
 if TYPE_CHECKING:
     from cqi.learners.base import TreeLearner
@@ -89,23 +89,32 @@ class Chain:
 def fused_chain(env: gym.Env) -> Chain | None:
     """The environment under ``env`` with its compiled dynamics, if only pass-through wrappers sit
     on top of it and it does not render; else None (the generic loop runs)."""
+    return find_chain(env)[0]
+
+
+def find_chain(env: gym.Env) -> tuple[Chain | None, str]:
+    """``(chain, "")``, or ``(None, why the fused loops cannot run env)``."""
     time_limit, checkers = None, []
     layer = env
     while isinstance(layer, gym.Wrapper):
         if type(layer) not in PASS_THROUGH:
-            return None
+            return None, f"it is wrapped in {type(layer).__name__}, which the compiled loops cannot see through"
         if isinstance(layer, TimeLimit):
             if time_limit is not None:
-                return None
+                return None, "it is wrapped in two TimeLimits"
             time_limit = layer
         if isinstance(layer, PassiveEnvChecker):
             checkers.append(layer)
         layer = layer.env
     if getattr(layer, "render_mode", None) is not None:
-        return None
+        return None, f"it renders (render_mode={layer.render_mode!r})"
     dynamics = dynamics_for(layer)
-    engine = None if dynamics is None else engine_for(dynamics)
-    return None if engine is None else Chain(layer, dynamics, engine, time_limit, checkers)
+    if dynamics is None:
+        return None, f"{type(layer).__name__} offers no compiled dynamics (see cqi.envs.compiled)"
+    engine = engine_for(dynamics)
+    if engine is None:
+        return None, f"the compiled dynamics of {type(layer).__name__} cannot be imported by name"
+    return Chain(layer, dynamics, engine, time_limit, checkers), ""
 
 
 class FusedLoop:
@@ -153,8 +162,8 @@ def fused_training_loop(agent: TreeLearner, env: gym.Env, obs: np.ndarray, stop_
 
 
 def fused_evaluation(
-    policy: Any,
-    env: gym.Env,
+    policy: TreePolicy,
+    chain: Chain,
     obs: np.ndarray,
     steps: int,
     epsilon: float,
@@ -162,20 +171,20 @@ def fused_evaluation(
     chunk: int,
     seed: int,
     progress: Any,
-) -> Evaluation | None:
-    """``evaluate`` in compiled code, from the state ``env`` was just reset to; None when the
-    environment offers no compiled dynamics (or the policy is not a tree)."""
-    chain = fused_chain(env)
-    if chain is None or not isinstance(policy, TreePolicy):
-        return None
+) -> Evaluation:
+    """``evaluate`` in compiled code, from the state the environment of ``chain`` was just reset
+    to. Memory stays that of one chunk, plus 9 bytes per completed episode."""
     dyn = chain.dynamics
     obs = np.array(obs, dtype=np.float64)
-    rewards, success = np.zeros(steps), np.zeros(steps, dtype=np.bool_)
+    size = min(chunk, steps)
+    rewards, success = np.zeros(size), np.zeros(size, dtype=np.bool_)
     loop_f, loop_i = np.zeros(1), chain.loop_ints(0, False)
     arrays = (policy.feature, policy.threshold, policy.children_left, policy.children_right, policy.action)
+    tally = EpisodeTally()
     done = 0
     while done < steps:
         us = rng.random(min(chunk, steps - done))
+        loop_i[L_RECORDED] = 0
         i = 0
         while i < len(us):
             i = chain.engine.evaluate_chunk(
@@ -184,15 +193,12 @@ def fused_evaluation(
             )  # fmt: skip
             if i < len(us) or (loop_i[L_PYTHON_RESET] and loop_i[L_ELAPSED] == 0):
                 chain.reset_in_python(obs)
+        k = int(loop_i[L_RECORDED])
+        tally.extend(rewards[:k], success[:k] if dyn.reports_success else None)
         done += len(us)
         progress(len(us))
     chain.write_back(int(loop_i[L_ELAPSED]))
-    k = int(loop_i[L_RECORDED])
-    known = success[:k].tolist() if dyn.reports_success else [None] * k
-    return summarize(
-        rewards[:k].tolist(), known, policy.n_nodes, steps, epsilon, seed=seed,
-        unfinished_steps=int(loop_i[L_ELAPSED]),
-    )  # fmt: skip
+    return summarize(tally, policy.n_nodes, steps, epsilon, seed=seed, unfinished_steps=int(loop_i[L_ELAPSED]))
 
 
 def fused_random_run(env: gym.Env, steps: int, seed: int) -> tuple[int, float]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from array import array
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -49,9 +50,30 @@ class Evaluation:
         return out
 
 
+class EpisodeTally:
+    """The completed episodes of an evaluation, in 9 bytes each (their return, and whether each
+    succeeded), so that memory stays small however many steps an evaluation runs."""
+
+    def __init__(self) -> None:
+        self.rewards = array("d")
+        self.successes = bytearray()  # 0 failed, 1 succeeded, 2 the environment does not say
+
+    def add(self, reward: float, success: bool | None) -> None:
+        self.rewards.append(reward)
+        self.successes.append(2 if success is None else int(success))
+
+    def extend(self, rewards: np.ndarray, successes: np.ndarray | None) -> None:
+        """Episodes from a compiled loop (``successes`` None: the environment does not say)."""
+        self.rewards.frombytes(np.ascontiguousarray(rewards, dtype=np.float64).tobytes())
+        codes = np.full(len(rewards), 2, np.uint8) if successes is None else np.asarray(successes, np.uint8)
+        self.successes.extend(codes.tobytes())
+
+    def __len__(self) -> int:
+        return len(self.rewards)
+
+
 def summarize(
-    rewards: list[float],
-    successes: list[bool | None],
+    tally: EpisodeTally,
     n_nodes: int | None,
     steps: int,
     epsilon: float,
@@ -59,11 +81,11 @@ def summarize(
     seed: int | None = None,
     unfinished_steps: int = 0,
 ) -> Evaluation:
-    """The Evaluation of the completed episodes' ``rewards`` and ``successes`` (None where the
-    environment does not say); ``unfinished_steps``: the steps of the episode still running."""
-    r = np.asarray(rewards, dtype=np.float64)
-    known = [s for s in successes if s is not None]
-    rate = (sum(known) / len(known)) if known and len(known) == len(successes) else None
+    """The Evaluation of the completed episodes in ``tally``; ``unfinished_steps``: the steps of
+    the episode still running. The success rate is known only when every episode said."""
+    r = np.frombuffer(tally.rewards, dtype=np.float64).copy() if len(tally) else np.zeros(0)
+    codes = np.frombuffer(bytes(tally.successes), dtype=np.uint8)
+    rate = float(np.count_nonzero(codes == 1)) / len(codes) if len(codes) and not (codes == 2).any() else None
     return Evaluation(
         mean_episode_reward=float(r.mean()) if len(r) else math.nan,
         median_episode_reward=float(np.median(r)) if len(r) else math.nan,

@@ -1,0 +1,101 @@
+"""Worker processes that a Ctrl-C cannot break: how every pool of the package starts and stops.
+
+Workers are started with SIGINT blocked (:func:`sigint_blocked`) and ignore it from their first
+line on (:func:`worker_setup`), so the terminal's Ctrl-C, which goes to every process of the
+foreground group, acts on the driver alone; the driver then ends the pool (:func:`stop_pool`).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import contextlib
+import multiprocessing
+import signal
+import threading
+from collections.abc import Callable, Iterator
+
+
+def worker_setup() -> None:
+    """A local worker's start. SIGINT, blocked since the worker was spawned (see
+    :func:`sigint_blocked`), is ignored for good, and a Ctrl-C that came meanwhile is dropped.
+    Progress bars share a thread lock, not tqdm's default multiprocessing lock: a named semaphore
+    that a worker terminated at Ctrl-C would leave registered (the resource tracker would warn
+    about it at exit)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(signal, "pthread_sigmask"):
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    import tqdm
+
+    tqdm.tqdm.set_lock(threading.RLock())
+
+
+@contextlib.contextmanager
+def sigint_blocked() -> Iterator[None]:
+    """Start processes inside this block: they begin with SIGINT blocked (a child inherits its
+    parent thread's signal mask) until :func:`worker_setup` ignores it, and a Ctrl-C here is
+    held back until the block ends, then given to the handler it was held from (Python's own
+    raises ``KeyboardInterrupt``). Held back because
+    Python runs its handler in the main thread whatever the mask (another thread takes the
+    signal): raised halfway through a start, it would close the pipe a child is reading its
+    start-up data from, and that child would print a traceback. An ignored SIGINT stays ignored.
+    A no-op without POSIX masks; outside the main thread only the mask applies."""
+    if not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.getsignal(signal.SIGINT)
+    hold = threading.current_thread() is threading.main_thread() and callable(previous)  # else ignored/default
+    if hold:
+        signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        if hold:
+            signal.signal(signal.SIGINT, previous)
+    if caught:
+        previous(signal.SIGINT, None)  # the handler it was held from (Python's: KeyboardInterrupt)
+
+
+@contextlib.contextmanager
+def sigint_ignored() -> Iterator[None]:
+    """This process ignores SIGINT inside the block (a second Ctrl-C while cleaning up after the
+    first one); a no-op outside the main thread."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, handler)
+
+
+def stop_pool(pool: cf.ProcessPoolExecutor) -> None:
+    """End a pool now: terminate its workers (their trials stay pending) and wait for its
+    threads. Futures are not cancelled: the pool's manager thread marks them broken, which a
+    cancelled future would refuse (``InvalidStateError``)."""
+    with sigint_ignored():
+        for process in list((pool._processes or {}).values()):  # no public way to reach the workers
+            with contextlib.suppress(OSError, AttributeError):
+                process.terminate()
+        pool.shutdown(wait=True)
+
+
+def process_pool(
+    workers: int, initializer: Callable[..., None] | None = None, initargs: tuple = ()
+) -> cf.ProcessPoolExecutor:
+    """A pool of ``workers`` spawned processes, each set up by :func:`worker_setup` and then
+    ``initializer(*initargs)``; its processes start at the first submit, which must happen inside
+    :func:`sigint_blocked`."""
+    context = multiprocessing.get_context("spawn")
+    return cf.ProcessPoolExecutor(
+        workers, mp_context=context, initializer=_setup_then, initargs=(initializer, initargs)
+    )
+
+
+def _setup_then(initializer: Callable[..., None] | None, initargs: tuple) -> None:
+    worker_setup()
+    if initializer is not None:
+        initializer(*initargs)

@@ -1,0 +1,494 @@
+"""Refinement: a tree improved by the return of its episodes, within a size.
+
+CQI grows a tree from Q estimates; a user judges it by its return at a size small enough to
+read. :func:`refine` searches the trees near the one it is given, judging every candidate on
+the return of fixed *search* episodes (:class:`cqi.training.judge.Judge`: thousands of
+candidates a second on an environment with compiled dynamics), and keeps a candidate only when
+separate *validation* episodes agree. The moves, tried in turn until a whole round changes
+nothing (or the budget ends):
+
+1. **reward pruning**: a branch collapsed into one leaf (each action tried) when the return does
+   not drop: the size shrinks at no cost;
+2. **leaf actions**: every other action of every leaf;
+3. **tests**: every branch's feature and threshold replaced by every feature at quantiles of the
+   states that reach the branch;
+4. **thresholds together** by CMA-ES (the ``cma`` package), each scaled by the spread of the
+   states at its branch;
+5. **splits** within ``max_nodes``: a leaf split by the test and pair of actions that give the
+   most return;
+6. **re-growing**: a subtree collapsed and grown again, split by split, by return (building that
+   is not additive: the paper's future work).
+
+A move is *accepted* when it raises the search return, or keeps it with fewer nodes, and the
+validation return is at least the current tree's. So the validation return never falls and the
+refined tree is never worse on validation than the tree given (when that tree has more than
+``max_nodes`` nodes it is first pruned to fit, by the collapses that cost least on the search
+episodes, and that pruned tree is the one the guarantee is against; ``before`` still reports
+the given tree's returns). Everything is seeded: the same seed and budget give the same tree.
+Bounded by ``seconds`` the search stops when the time is up, so how far it got depends on the
+machine; ``max_trees`` (a budget in judged trees) does not.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from cqi.core.checks import check_int, check_real, check_seed
+from cqi.core.seeding import REFINE, resolve_seed, stream
+from cqi.policy.tree_policy import TreePolicy
+from cqi.tailor import shapes
+from cqi.tailor.shapes import Branch, Leaf, Path, Shape
+from cqi.training.judge import Judge
+from cqi.training.loop import check_env
+
+MOVES = ("prune", "actions", "tests", "thresholds", "split", "regrow")
+QUANTILES = 12  # thresholds tried per feature at a node, at quantiles of the states there
+
+
+@dataclass(frozen=True)
+class Move:
+    """One accepted change: what it did, where, and the returns before and after it."""
+
+    kind: str
+    where: str
+    search: tuple[float, float]
+    validation: tuple[float, float]
+    nodes: tuple[int, int]
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(
+            kind=self.kind, where=self.where, search=list(self.search), validation=list(self.validation),
+            nodes=list(self.nodes),
+        )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """What :func:`refine` did: the refined policy, the returns before and after on the search
+    and validation episodes, and every accepted move."""
+
+    policy: TreePolicy
+    before: float  # the given tree's mean validation return
+    after: float  # the refined tree's
+    search_before: float
+    search_after: float
+    nodes_before: int
+    nodes_after: int
+    moves: list[Move] = field(default_factory=list)
+    trees_judged: int = 0
+    seconds: float = 0.0
+    seed: int = 0
+    engine: str = "compiled"
+    search_episodes: int = 0
+    validation_episodes: int = 0
+
+    @property
+    def gain(self) -> float:
+        """Validation return gained (never negative for a tree that fitted ``max_nodes``)."""
+        return self.after - self.before
+
+    def table(self) -> str:
+        """The before/after table ``cqi refine`` prints."""
+        rows = [
+            ("", "before", "after"),
+            ("nodes", str(self.nodes_before), str(self.nodes_after)),
+            (
+                f"search return ({self.search_episodes} episodes)",
+                f"{self.search_before:.2f}",
+                f"{self.search_after:.2f}",
+            ),
+            (
+                f"validation return ({self.validation_episodes} episodes)",
+                f"{self.before:.2f}",
+                f"{self.after:.2f}",
+            ),
+        ]
+        width = [max(len(r[i]) for r in rows) for i in range(3)]
+        episodes = f"(search: {self.search_episodes} episodes, validation: {self.validation_episodes} others)"
+        return episodes + "\n" + "\n".join(f"{r[0]:<{width[0]}}  {r[1]:>{width[1]}}  {r[2]:>{width[2]}}" for r in rows)
+
+    def record(self) -> dict[str, Any]:
+        """JSON-ready summary (for a policy's metadata and metrics.json)."""
+        return dict(
+            before=self.before, after=self.after, search_before=self.search_before, search_after=self.search_after,
+            nodes_before=self.nodes_before, nodes_after=self.nodes_after, moves=len(self.moves),
+            trees_judged=self.trees_judged, seconds=round(self.seconds, 3), seed=self.seed, engine=self.engine,
+            search_episodes=self.search_episodes, validation_episodes=self.validation_episodes,
+        )  # fmt: skip
+
+
+class OutOfBudget(Exception):
+    """The search's budget (time or trees judged) is spent."""
+
+
+class Search:
+    """The state of one refinement: the current tree, its returns, the judges and the budget."""
+
+    def __init__(
+        self,
+        search: Judge,
+        validation: Judge,
+        n_actions: int,
+        max_nodes: int,
+        rng: np.random.Generator,
+        deadline: float,
+        max_trees: int | None,
+        progress: Callable[[int], None] | None,
+    ) -> None:
+        self.search, self.validation = search, validation
+        self.n_actions, self.max_nodes, self.rng = n_actions, max_nodes, rng
+        self.deadline, self.max_trees, self.progress = deadline, max_trees, progress
+        self.judged = 0
+        self.moves: list[Move] = []
+        self.shape: Shape = Leaf(0, (0.0,) * n_actions)
+        self.s = self.v = -math.inf
+        self._states: np.ndarray | None = None
+
+    # -- judging ------------------------------------------------------------------------------
+    def spend(self, n: int) -> None:
+        if time.monotonic() > self.deadline or (self.max_trees is not None and self.judged >= self.max_trees):
+            raise OutOfBudget
+        self.judged += n
+        if self.progress is not None:
+            self.progress(n)
+
+    def search_returns(self, candidates: list[Shape]) -> np.ndarray:
+        out = np.empty(len(candidates))
+        batch = 256
+        for i in range(0, len(candidates), batch):
+            part = candidates[i : i + batch]
+            self.spend(len(part))
+            out[i : i + len(part)] = self.search.means([shapes.flat(c) for c in part])
+        return out
+
+    def start(self, shape: Shape) -> None:
+        self.shape = shape
+        self.s = float(self.search.means([shapes.flat(shape)])[0])
+        self.v = float(self.validation.means([shapes.flat(shape)])[0])
+        self._states = None
+
+    def states(self) -> np.ndarray:
+        """The states the current tree meets on the search episodes."""
+        if self._states is None:
+            self._states = self.search.states(shapes.flat(self.shape))
+        return self._states
+
+    # -- accepting ----------------------------------------------------------------------------
+    def offer(self, kind: str, candidates: list[tuple[Shape, str]], scores: np.ndarray | None = None) -> bool:
+        """Accept the best of ``candidates`` that beats the current tree on the search episodes
+        (more return, or as much with fewer nodes) and is not worse on validation; the search's
+        best few are checked on validation, best first. True if one was accepted."""
+        if not candidates:
+            return False
+        if scores is None:
+            scores = self.search_returns([c for c, _ in candidates])
+        sizes = np.array([shapes.size(c) for c, _ in candidates])
+        n = shapes.size(self.shape)
+        better = (scores > self.s) | ((scores == self.s) & (sizes < n))
+        order = [i for i in np.lexsort((np.arange(len(sizes)), sizes, -scores)) if better[i]][:4]
+        if not order:
+            return False
+        self.spend(len(order))
+        checked = self.validation.means([shapes.flat(candidates[i][0]) for i in order])
+        for i, v in zip(order, checked, strict=True):
+            if v >= self.v:
+                shape, where = candidates[i]
+                self.moves.append(Move(kind, where, (self.s, float(scores[i])), (self.v, float(v)), (n, int(sizes[i]))))
+                self.shape, self.s, self.v = shape, float(scores[i]), float(v)
+                self._states = None
+                return True
+        return False
+
+    # -- moves --------------------------------------------------------------------------------
+    def leaf_for(self, node: Shape, action: int) -> Leaf:
+        leaves = shapes.leaves_under(node)
+        return Leaf(action, tuple(np.mean([leaf.q for leaf in leaves], axis=0).tolist()))
+
+    def prune(self) -> bool:
+        """Collapse a branch into a leaf, each action tried."""
+        candidates = [
+            (shapes.replaced(self.shape, p, self.leaf_for(s, a)), f"node {fmt(p)} -> leaf {a}")
+            for p, s in shapes.walk(self.shape)
+            if isinstance(s, Branch)
+            for a in range(self.n_actions)
+        ]
+        return self.offer("prune", candidates)
+
+    def actions(self) -> bool:
+        """Every other action of every leaf."""
+        candidates = [
+            (shapes.replaced(self.shape, p, Leaf(a, s.q)), f"leaf {fmt(p)}: action {s.action} -> {a}")
+            for p, s in shapes.walk(self.shape)
+            if isinstance(s, Leaf)
+            for a in range(self.n_actions)
+            if a != s.action
+        ]
+        return self.offer("actions", candidates)
+
+    def thresholds_at(self, rows: np.ndarray, f: int) -> np.ndarray:
+        """Thresholds to try on feature ``f`` at a node that the states ``rows`` reach."""
+        values = self.states()[rows, f]
+        if len(values) < 2:
+            return np.zeros(0)
+        cuts = np.unique(np.quantile(values, np.arange(1, QUANTILES + 1) / (QUANTILES + 1)))
+        return cuts[np.isfinite(cuts)]
+
+    def tests(self) -> bool:
+        """Every branch's test replaced by another feature or threshold."""
+        f = shapes.flat(self.shape)
+        rows = shapes.reaching(f, self.states())
+        candidates = []
+        for i, p in enumerate(f.paths):
+            if f.feature[i] < 0:
+                continue
+            s = shapes.at(self.shape, p)
+            assert isinstance(s, Branch)
+            for feature in range(self.states().shape[1]):
+                for t in self.thresholds_at(rows[i], feature):
+                    if feature != s.feature or t != s.threshold:
+                        new = Branch(feature, float(t), s.left, s.right)
+                        candidates.append((shapes.replaced(self.shape, p, new), f"node {fmt(p)}: x{feature} < {t:.4g}"))
+        return self.offer("tests", candidates)
+
+    def split(self) -> bool:
+        """A leaf split into two, by the test and the pair of actions with the most return."""
+        if shapes.size(self.shape) + 2 > self.max_nodes:
+            return False
+        return self.offer("split", self.splits_of(self.shape, ()))
+
+    def splits_of(self, root: Shape, at: Path) -> list[tuple[Shape, str]]:
+        """Every split of every leaf under ``at`` (the whole tree for ``()``)."""
+        f = shapes.flat(self.shape)
+        rows = shapes.reaching(f, self.states())
+        candidates = []
+        for i, p in enumerate(f.paths):
+            if f.feature[i] >= 0 or p[: len(at)] != at:
+                continue
+            leaf = shapes.at(self.shape, p)
+            assert isinstance(leaf, Leaf)
+            for feature in range(self.states().shape[1]):
+                for t in self.thresholds_at(rows[i], feature):
+                    for a, b in self.action_pairs(leaf.action):
+                        new = Branch(feature, float(t), Leaf(a, leaf.q), Leaf(b, leaf.q))
+                        where = f"leaf {fmt(p)} split on x{feature} < {t:.4g} ({a} | {b})"
+                        candidates.append((shapes.replaced(self.shape, p, new), where))
+        return candidates
+
+    def action_pairs(self, action: int) -> list[tuple[int, int]]:
+        """The actions two new leaves may take: every different pair (for many actions, those that
+        keep the split leaf's action on one side)."""
+        n = self.n_actions
+        if n <= 4:
+            return [(a, b) for a in range(n) for b in range(n) if a != b]
+        return [(action, b) for b in range(n) if b != action] + [(a, action) for a in range(n) if a != action]
+
+    def regrow(self) -> bool:
+        """A subtree collapsed, then grown again split by split (up to its size), by return."""
+        before = self.shape
+        for p, s in list(shapes.walk(before)):
+            if not isinstance(s, Branch) or shapes.at(self.shape, p) != s:
+                continue
+            budget = shapes.size(s)
+            best_action = max(
+                range(self.n_actions),
+                key=lambda a: (self.score(shapes.replaced(self.shape, p, self.leaf_for(s, a))), -a),
+            )
+            grown: Shape = shapes.replaced(self.shape, p, self.leaf_for(s, best_action))
+            current, current_score = grown, self.score(grown)
+            while shapes.size(shapes.at(current, p)) + 2 <= budget and shapes.size(current) + 2 <= self.max_nodes:
+                saved = self.shape
+                self.shape, self._states = current, None
+                options = self.splits_of(current, p)
+                self.shape, self._states = saved, None
+                if not options:
+                    break
+                scores = self.search_returns([c for c, _ in options])
+                k = int(np.argmax(scores))
+                if scores[k] <= current_score:
+                    break
+                current, current_score = options[k][0], float(scores[k])
+            if current != s and self.offer("regrow", [(current, f"subtree at {fmt(p)} regrown")]):
+                return True
+        return False
+
+    def score(self, shape: Shape) -> float:
+        return float(self.search_returns([shape])[0])
+
+    def thresholds(self, generations: int = 40) -> bool:
+        """Every threshold at once by CMA-ES, each in units of the spread of its branch's states."""
+        import cma
+
+        f = shapes.flat(self.shape)
+        branch = [i for i in range(f.n_nodes) if f.feature[i] >= 0]
+        if not branch:
+            return False
+        rows = shapes.reaching(f, self.states())
+        states = self.states()
+        x0 = np.array([f.threshold[i] for i in branch])
+        scale = np.array([spread(states[rows[i], f.feature[i]], states[:, f.feature[i]]) for i in branch])
+        paths = [f.paths[i] for i in branch]
+
+        def candidate(z: np.ndarray) -> Shape:
+            return shapes.with_thresholds(self.shape, {p: float(x0[k] + scale[k] * z[k]) for k, p in enumerate(paths)})
+
+        popsize = max(8, 4 + int(3 * math.log(len(branch))))
+        options = {
+            "popsize": popsize, "seed": np.nan, "verbose": -9, "maxiter": generations, "tolflatfitness": 5,
+            "randn": lambda *shape: self.rng.standard_normal(shape), "tolfun": 0.0, "tolx": 1e-6,
+        }  # fmt: skip
+        if len(branch) == 1:
+            return self.line_search(candidate)
+        es = cma.CMAEvolutionStrategy(np.zeros(len(branch)), 0.5, options)
+        best_z, best_s = np.zeros(len(branch)), self.s
+        while not es.stop():
+            zs = es.ask()
+            scores = self.search_returns([candidate(np.asarray(z)) for z in zs])
+            es.tell(zs, (-scores).tolist())
+            k = int(np.argmax(scores))
+            if scores[k] > best_s:
+                best_z, best_s = np.asarray(zs[k]), float(scores[k])
+        if best_s <= self.s:
+            return False
+        return self.offer("thresholds", [(candidate(best_z), "thresholds by CMA-ES")], np.array([best_s]))
+
+    def line_search(self, candidate: Callable[[np.ndarray], Shape]) -> bool:
+        """One threshold: a grid over +-3 spreads (CMA-ES needs two dimensions or more)."""
+        zs = np.linspace(-3.0, 3.0, 61)
+        scores = self.search_returns([candidate(np.array([z])) for z in zs])
+        k = int(np.argmax(scores))
+        return scores[k] > self.s and self.offer(
+            "thresholds", [(candidate(np.array([zs[k]])), "threshold by line search")], scores[k : k + 1]
+        )
+
+    def shrink_to(self, max_nodes: int) -> None:
+        """Prune until the tree has at most ``max_nodes`` nodes, each time by the collapse that
+        keeps the most search return (the refinement then starts from there)."""
+        while shapes.size(self.shape) > max_nodes:
+            options = [
+                (shapes.replaced(self.shape, p, self.leaf_for(s, a)), f"node {fmt(p)} -> leaf {a} (to fit max_nodes)")
+                for p, s in shapes.walk(self.shape)
+                if isinstance(s, Branch)
+                for a in range(self.n_actions)
+            ]
+            scores = self.search.means([shapes.flat(c) for c, _ in options])
+            sizes = np.array([shapes.size(c) for c, _ in options])
+            k = int(np.lexsort((-sizes, -scores))[0])
+            n = shapes.size(self.shape)
+            shape, where = options[k]
+            v = float(self.validation.means([shapes.flat(shape)])[0])
+            self.moves.append(Move("prune", where, (self.s, float(scores[k])), (self.v, v), (n, int(sizes[k]))))
+            self.shape, self.s, self.v, self._states = shape, float(scores[k]), v, None
+
+
+def spread(here: np.ndarray, everywhere: np.ndarray) -> float:
+    """A scale for a threshold: the spread of the states at its node, else of all states, else 1."""
+    for values in (here, everywhere):
+        values = values[np.isfinite(values)]
+        if len(values) >= 2:
+            s = float(np.std(values))
+            if s > 0:
+                return s
+    return 1.0
+
+
+def fmt(path: Path) -> str:
+    return "root" if not path else "".join("LR"[side] for side in path)
+
+
+def refine(
+    policy: TreePolicy,
+    env: gym.Env,
+    *,
+    max_nodes: int,
+    seconds: float | None = None,
+    seed: int | None = None,
+    max_trees: int | None = None,
+    search_episodes: int = 200,
+    validation_episodes: int = 200,
+    epsilon: float = 0.0,
+    max_steps: int | None = None,
+    moves: tuple[str, ...] = MOVES,
+    engine: str = "auto",
+    workers: int | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> Refinement:
+    """``policy`` improved by the return of its episodes on ``env``, with at most ``max_nodes``
+    nodes (see the module docstring for the moves and the rule that accepts them).
+
+    ``search_episodes`` and ``validation_episodes``: how many episodes judge every candidate and
+    confirm a move (their seeds drawn from ``seed``, the two sets disjoint), run greedily unless
+    ``epsilon`` says otherwise, and cut at ``max_steps`` (default: the environment's limit, else
+    1,000). ``seconds`` and ``max_trees`` bound the search (None: until a whole round of moves
+    changes nothing); ``moves`` picks which moves it may use. ``engine`` and ``workers`` are the
+    judge's (:class:`cqi.training.judge.Judge`): compiled on environments with compiled dynamics,
+    else episodes spread over processes. ``progress(n)`` hears of every ``n`` trees judged.
+    """
+    if not isinstance(policy, TreePolicy):
+        raise TypeError(f"refine needs a TreePolicy, got {type(policy).__name__}")
+    check_env(policy, env)
+    check_int("max_nodes", max_nodes, 1)
+    if seconds is not None:
+        check_real("seconds", seconds, 0.0, math.inf, low_open=True)
+    if max_trees is not None:
+        check_int("max_trees", max_trees, 1)
+    check_int("search_episodes", search_episodes, 1, 100_000)
+    check_int("validation_episodes", validation_episodes, 1, 100_000)
+    unknown = sorted(set(moves) - set(MOVES))
+    if unknown:
+        raise ValueError(f"unknown moves {unknown}; the moves are {list(MOVES)}")
+    seed = resolve_seed(check_seed(seed))
+    started = time.monotonic()
+    rng = stream(seed, REFINE)
+    seeds = rng.choice(2**31 - 1, size=search_episodes + validation_episodes, replace=False)
+    common = dict(epsilon=epsilon, max_steps=max_steps, engine=engine, workers=workers)
+    with (
+        Judge(env, seeds[:search_episodes], explore_seed=int(rng.integers(2**63)), **common) as search,
+        Judge(env, seeds[search_episodes:], explore_seed=int(rng.integers(2**63)), **common) as validation,
+    ):
+        deadline = started + seconds if seconds is not None else math.inf
+        state = Search(search, validation, policy.n_actions, max_nodes, rng, deadline, max_trees, progress)
+        given = shapes.from_policy(policy.simplify())
+        state.start(given)
+        search_before, before = state.s, state.v
+        state.shrink_to(max_nodes)
+        try:
+            changed = True
+            while changed:
+                changed = False
+                for name in moves:
+                    while getattr(state, name)():
+                        changed = True
+        except OutOfBudget:
+            pass
+        refined = shapes.to_policy(state.shape, policy, dict(policy.metadata)).simplify()
+    result = Refinement(
+        policy=refined, before=before, after=state.v, search_before=search_before, search_after=state.s,
+        nodes_before=policy.n_nodes, nodes_after=refined.n_nodes, moves=state.moves, trees_judged=state.judged,
+        seconds=time.monotonic() - started, seed=seed, engine=search.engine, search_episodes=search_episodes,
+        validation_episodes=validation_episodes,
+    )  # fmt: skip
+    return with_refine_record(result, policy)
+
+
+def with_refine_record(result: Refinement, given: TreePolicy) -> Refinement:
+    """``result`` whose policy's metadata lists the refinement among its edits."""
+    import copy
+    import dataclasses
+
+    metadata = copy.deepcopy(given.metadata)
+    record = dict(edit="refine", **result.record())
+    edits = metadata.get("edits")
+    metadata["edits"] = [*edits, record] if isinstance(edits, list) else [record]
+    p = result.policy
+    policy = TreePolicy(
+        p.feature, p.threshold, p.children_left, p.children_right, p.q, action=p.action, visits=p.visits,
+        feature_names=p.feature_names, action_names=p.action_names, metadata=metadata,
+    )  # fmt: skip
+    return dataclasses.replace(result, policy=policy)

@@ -1,0 +1,343 @@
+"""Judging many trees by their return: every candidate on the same fixed episodes, in one call.
+
+A search over trees (:mod:`cqi.tailor.refine`) asks the same question thousands of times: what
+does this tree score on these episodes? A :class:`Judge` holds the episodes (the starts that
+``env.reset(seed=s)`` gives for each of its seeds, a step cap, and, when judging at
+``epsilon > 0``, the uniforms every step of every episode explores with) and answers for a whole
+batch of trees at once:
+
+* **compiled** (an environment with compiled dynamics, :mod:`cqi.envs.compiled`): the trees are
+  packed into one set of arrays and every (tree, episode) pair runs in one compiled call, the pairs
+  spread over numba's threads (``workers``);
+* **python** (any other environment): the episodes are stepped by the environment itself, spread
+  over ``workers`` processes, each with its own copy of the environment made from its spec (in
+  this process when the environment cannot be made again: one not made by ``gymnasium.make``, or
+  wrapped in more than ``make`` adds).
+
+Both give the same returns, bit for bit, on an environment that offers both, and neither depends
+on the number of workers. An episode ends when the environment ends it (termination or its time
+limit) or after ``max_steps`` steps (default: the time limit, else :data:`JUDGE_CAP`, so that a
+tree that loops is judged as bad as it is).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers import TimeLimit
+
+from cqi.core.checks import check_int, check_real
+from cqi.core.processes import process_pool, sigint_blocked, stop_pool
+from cqi.core.seeding import JUDGE_EXPLORE, stream
+from cqi.core.tree import explore_action
+from cqi.policy.tree_policy import TreePolicy
+from cqi.training.fused import PASS_THROUGH, find_chain
+from cqi.training.loop import check_env
+
+JUDGE_CAP = 1_000
+"""Steps after which a judged episode is cut when the environment has no limit of its own."""
+ENGINES = ("auto", "compiled", "python")
+
+
+@dataclass(frozen=True)
+class Packed:
+    """Trees in one set of parallel arrays: tree ``t``'s nodes are ``roots[t]..roots[t+1]-1``, its
+    children indices global."""
+
+    feature: np.ndarray
+    threshold: np.ndarray
+    children_left: np.ndarray
+    children_right: np.ndarray
+    action: np.ndarray
+    roots: np.ndarray
+
+    @property
+    def n_trees(self) -> int:
+        return len(self.roots)
+
+
+def pack(policies: Sequence[TreePolicy]) -> Packed:
+    """``policies`` packed into one set of arrays (see :class:`Packed`)."""
+    sizes = np.array([p.n_nodes for p in policies], dtype=np.int64)
+    roots = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+
+    def children(name: str) -> np.ndarray:
+        parts = [np.where(p_children >= 0, p_children + r, -1) for p_children, r in
+                 zip((getattr(p, name) for p in policies), roots.tolist(), strict=True)]  # fmt: skip
+        return np.concatenate(parts).astype(np.int64)
+
+    return Packed(
+        np.concatenate([p.feature for p in policies]).astype(np.int64),
+        np.concatenate([p.threshold for p in policies]).astype(np.float64),
+        children("children_left"),
+        children("children_right"),
+        np.concatenate([p.action for p in policies]).astype(np.int64),
+        roots,
+    )
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """What every judged tree did on every episode: arrays of shape (trees, episodes)."""
+
+    returns: np.ndarray
+    lengths: np.ndarray
+    successes: np.ndarray | None  # None: the environment does not say
+
+    @property
+    def means(self) -> np.ndarray:
+        """Each tree's mean return over the episodes."""
+        return self.returns.mean(axis=1)
+
+
+class Judge:
+    """Scores trees by their return on fixed episodes (see the module docstring).
+
+    ``env``: the environment (its spaces must match the trees'); ``seeds``: one reset seed per
+    episode; ``epsilon``: exploration while judging (0: greedy), its uniforms from
+    ``explore_seed``; ``engine``: ``"auto"`` (compiled when the environment offers compiled
+    dynamics), ``"compiled"`` or ``"python"``; ``workers``: threads or processes (None: one per
+    core). Use it as a context manager, or ``close()`` it, to end the worker processes.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        seeds: Sequence[int] | np.ndarray,
+        *,
+        epsilon: float = 0.0,
+        explore_seed: int = 0,
+        max_steps: int | None = None,
+        engine: str = "auto",
+        workers: int | None = None,
+    ) -> None:
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {', '.join(map(repr, ENGINES))}, got {engine!r}")
+        self.seeds = [check_int("seed", s, 0, 2**32 - 1) for s in np.asarray(seeds).tolist()]
+        if not self.seeds:
+            raise ValueError("a judge needs at least one episode seed")
+        self.env = env
+        self.epsilon = check_real("epsilon", epsilon, 0.0, 1.0)
+        self.workers = check_int("workers", workers, 1) if workers is not None else (os.cpu_count() or 1)
+        limit = time_limit_of(env)
+        if max_steps is not None:
+            check_int("max_steps", max_steps, 1)
+        self.max_steps = min(limit or JUDGE_CAP, max_steps) if max_steps is not None else (limit or JUDGE_CAP)
+        n = len(self.seeds)
+        self.us = (
+            stream(explore_seed, JUDGE_EXPLORE).random((n, self.max_steps)) if self.epsilon > 0 else np.zeros((1, 1))
+        )
+        self.n_actions = int(env.action_space.n)
+        self.engine = "python"
+        self._pool: cf.ProcessPoolExecutor | None = None
+        self._remakeable = remakeable(env)
+        if engine != "python":
+            starts = compiled_starts(env, self.seeds)
+            if isinstance(starts, str):
+                if engine == "compiled":
+                    raise ValueError(f"engine='compiled' cannot judge on this environment: {starts}")
+            else:
+                self.engine = "compiled"
+                self._chain, self._starts, self._start_obs = starts
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.seeds)
+
+    def judge(self, trees: Sequence[TreePolicy | Any]) -> Verdict:
+        """Every tree on every episode. A tree is a ``TreePolicy`` (its spaces checked against
+        the environment's) or anything with its parallel arrays (``feature``, ``threshold``,
+        ``children_left``, ``children_right``, ``action``: a search's own candidates)."""
+        trees = list(trees)
+        if not trees:
+            raise ValueError("judge() needs at least one tree")
+        for tree in trees:
+            if isinstance(tree, TreePolicy):
+                check_env(tree, self.env)
+        packed = pack(trees)
+        if self.engine == "compiled":
+            return self._judge_compiled(packed)
+        return self._judge_python(packed)
+
+    def means(self, trees: Sequence[TreePolicy | Any]) -> np.ndarray:
+        """Each tree's mean return over the episodes."""
+        return self.judge(trees).means
+
+    def states(self, tree: TreePolicy | Any, limit: int = 200_000) -> np.ndarray:
+        """The observations ``tree`` meets on the episodes (episode after episode, at most
+        ``limit``): where a search looks for thresholds."""
+        check_int("limit", limit, 1)
+        packed = pack([tree])
+        if self.engine == "compiled":
+            out = np.zeros((limit, self._start_obs.shape[1]))
+            k = self._chain.engine.trace_episodes(
+                self._chain.dynamics.params, self._starts, self._start_obs, packed.feature, packed.threshold,
+                packed.children_left, packed.children_right, packed.action, self.n_actions, self.epsilon, self.us,
+                self.max_steps, out,
+            )  # fmt: skip
+            return out[:k].copy()
+        seen: list[np.ndarray] = []
+        run_episodes(self.env, self._task(packed), [(0, e) for e in range(self.n_episodes)], self.us, seen, limit)
+        return np.array(seen[:limit], dtype=np.float64).reshape(-1, self.env.observation_space.shape[0])
+
+    def _task(self, packed: Packed) -> tuple:
+        trees = tuple(a.tolist() for a in (packed.feature, packed.threshold, packed.children_left,
+                                           packed.children_right, packed.action, packed.roots))  # fmt: skip
+        return trees, self.n_actions, self.seeds, self.epsilon, self.max_steps
+
+    def _judge_compiled(self, packed: Packed) -> Verdict:
+        import numba
+
+        shape = (packed.n_trees, self.n_episodes)
+        returns, lengths, success = np.zeros(shape), np.zeros(shape, dtype=np.int64), np.zeros(shape, dtype=np.bool_)
+        chain = self._chain
+        previous = numba.get_num_threads()
+        numba.set_num_threads(min(self.workers, numba.config.NUMBA_NUM_THREADS))
+        try:
+            chain.engine.judge_episodes(
+                chain.dynamics.params, self._starts, self._start_obs, packed.feature, packed.threshold,
+                packed.children_left, packed.children_right, packed.action, packed.roots, self.n_actions,
+                self.epsilon, self.us, self.max_steps, returns, lengths, success,
+            )  # fmt: skip
+        finally:
+            numba.set_num_threads(previous)
+        return Verdict(returns, lengths, success if chain.dynamics.reports_success else None)
+
+    def _judge_python(self, packed: Packed) -> Verdict:
+        jobs = [(t, e) for t in range(packed.n_trees) for e in range(self.n_episodes)]
+        task = self._task(packed)
+        if self.workers == 1 or not self._remakeable or len(jobs) < 2:
+            rows = run_episodes(self.env, task, jobs, self.us)
+        else:
+            rows = self._run_in_pool(task, jobs)
+        shape = (packed.n_trees, self.n_episodes)
+        returns, lengths = np.zeros(shape), np.zeros(shape, dtype=np.int64)
+        success = np.zeros(shape, dtype=np.int8)
+        for (t, e), (total, steps, ok) in zip(jobs, rows, strict=True):
+            returns[t, e], lengths[t, e], success[t, e] = total, steps, -1 if ok is None else ok
+        return Verdict(returns, lengths, None if (success < 0).any() else success.astype(np.bool_))
+
+    def _run_in_pool(self, task: tuple, jobs: list[tuple[int, int]]) -> list[tuple[float, int, bool | None]]:
+        if self._pool is None:
+            self._pool = process_pool(self.workers, _make_worker_env, (self.env.spec, self.us))
+        blocks = np.array_split(np.arange(len(jobs)), min(len(jobs), 4 * self.workers))
+        pool = self._pool
+        try:
+            with sigint_blocked():  # the workers start at the first submit
+                futures = [pool.submit(_worker_episodes, task, [jobs[i] for i in b]) for b in blocks]
+            rows = [row for f in futures for row in f.result()]
+        except BaseException:
+            self._pool = None
+            stop_pool(pool)
+            raise
+        return rows
+
+    def close(self) -> None:
+        """End the worker processes (a later call starts new ones)."""
+        if self._pool is not None:
+            pool, self._pool = self._pool, None
+            pool.shutdown(wait=True)
+
+    def __enter__(self) -> Judge:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __del__(self) -> None:
+        if getattr(self, "_pool", None) is not None:
+            self._pool.shutdown(wait=False)
+
+
+def time_limit_of(env: gym.Env) -> int | None:
+    """The step limit of the outermost ``TimeLimit`` around ``env``, if any."""
+    layer = env
+    while isinstance(layer, gym.Wrapper):
+        if isinstance(layer, TimeLimit):
+            return int(layer._max_episode_steps)
+        layer = layer.env
+    return None
+
+
+def remakeable(env: gym.Env) -> bool:
+    """Whether ``gymnasium.make(env.spec)`` makes this very environment again: made from the
+    registry, wrapped in nothing but what ``make`` adds."""
+    layer = env
+    while isinstance(layer, gym.Wrapper):
+        if type(layer) not in PASS_THROUGH:
+            return False
+        layer = layer.env
+    return getattr(env, "spec", None) is not None and getattr(layer, "render_mode", None) is None
+
+
+def compiled_starts(env: gym.Env, seeds: list[int]) -> tuple[Any, np.ndarray, np.ndarray] | str:
+    """The compiled dynamics' chain and, per seed, the state and observation ``env.reset(seed)``
+    gives; or why the environment cannot be judged compiled."""
+    states, observations, chain = [], [], None
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        chain, why = find_chain(env)
+        if chain is None:
+            return why
+        states.append(chain.dynamics.state.copy())
+        observations.append(np.asarray(obs, dtype=np.float64))
+    return chain, np.ascontiguousarray(states), np.ascontiguousarray(observations)
+
+
+def run_episodes(
+    env: gym.Env,
+    task: tuple,
+    jobs: Sequence[tuple[int, int]],
+    us: np.ndarray,
+    seen: list[np.ndarray] | None = None,
+    limit: int = 0,
+) -> list[tuple[float, int, bool | None]]:
+    """``(return, length, success)`` of each (tree, episode) job, stepping ``env`` from Python
+    (the same rules as the compiled ``judge_episodes``); with ``seen``, the observations met are
+    appended to it until it holds ``limit``."""
+    (feature, threshold, left, right, action, roots), n_actions, seeds, epsilon, max_steps = task
+    out = []
+    for t, e in jobs:
+        obs, _ = env.reset(seed=seeds[e])
+        root = roots[t]
+        total, steps, info = 0.0, 0, {}
+        u_row = us[e] if epsilon > 0 else None
+        while steps < max_steps:
+            x = np.asarray(obs, dtype=np.float64)
+            if seen is not None:
+                if len(seen) >= limit:
+                    return out
+                seen.append(x)
+            values = x.tolist()
+            node = root
+            while feature[node] >= 0:
+                node = left[node] if values[feature[node]] < threshold[node] else right[node]
+            a = action[node]
+            if u_row is not None:
+                explored = explore_action(epsilon, u_row[steps], n_actions)
+                a = explored if explored >= 0 else a
+            obs, reward, terminated, truncated, info = env.step(int(a))
+            total += float(reward)
+            steps += 1
+            if terminated or truncated:
+                break
+        success = info.get("is_success")
+        out.append((total, steps, None if success is None else bool(success)))
+    return out
+
+
+_worker: dict[str, Any] = {}  # a judge's worker process: its environment and exploration uniforms
+
+
+def _make_worker_env(spec: Any, us: np.ndarray) -> None:
+    _worker.update(env=gym.make(spec), us=us)
+
+
+def _worker_episodes(task: tuple, jobs: list[tuple[int, int]]) -> list[tuple[float, int, bool | None]]:
+    return run_episodes(_worker["env"], task, jobs, _worker["us"])
