@@ -122,7 +122,8 @@ def test_the_environments_a_procedure_makes_are_closed(monkeypatch):
     monkeypatch.setattr(EnvChoice, "make", make)
     p = Procedure(steps=10_000, epsilon_duration=2_000, restarts=2, select_steps=2_000, distill_leaves=2)
     run_procedure(p, EnvChoice(ENV), PARAMS, seed=0)
-    assert len(made) == 4 and all(closed == [True] for closed in made)  # judge, two trainings, distillation
+    # the judge, the probe of whether restarts train apart, two trainings, distillation
+    assert len(made) == 5 and all(closed == [True] for closed in made)
 
 
 def test_a_tree_kept_within_the_budget_records_where_it_was_seen(monkeypatch):

@@ -133,7 +133,8 @@ class TrainConfig(Procedure):
         # Checked here, with the flags' names, before anything runs.
         wholes = (
             ("steps", 1), ("eval_steps", 1), ("epsilon_duration", 0), ("max_episode_steps", 0),
-            ("restarts", 1), ("select_steps", 1), ("distill_leaves", 0),
+            ("restarts", 1), ("select_steps", 1), ("distill_leaves", 0), ("refine_nodes", 0), ("refine_trees", 1),
+            ("refine_episodes", 1),
         )  # fmt: skip
         for name, low in wholes:
             value = getattr(self, name)

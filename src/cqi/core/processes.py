@@ -13,6 +13,7 @@ import multiprocessing
 import signal
 import threading
 from collections.abc import Callable, Iterator
+from typing import Any
 
 
 def worker_setup() -> None:
@@ -99,3 +100,40 @@ def _setup_then(initializer: Callable[..., None] | None, initargs: tuple) -> Non
     worker_setup()
     if initializer is not None:
         initializer(*initargs)
+
+
+def run_jobs(fn: Callable[..., Any], jobs: list[tuple], workers: int, ray: str | None = None) -> list[Any]:
+    """``[fn(*job) for job in jobs]``, the jobs run at once in ``workers`` spawned processes (or as
+    Ray tasks on the cluster at ``ray``: an address, "auto", or "local" to start one), results in
+    the jobs' order; the first error raised by a job is raised here, and a Ctrl-C ends the
+    workers."""
+    if ray is not None:
+        return run_on_ray(fn, jobs, ray)
+    if workers <= 1 or len(jobs) <= 1:
+        return [fn(*job) for job in jobs]
+    pool = process_pool(min(workers, len(jobs)))
+    try:
+        with sigint_blocked():  # the workers start at the first submit
+            futures = [pool.submit(fn, *job) for job in jobs]
+        results = [f.result() for f in futures]
+    except BaseException:
+        stop_pool(pool)
+        raise
+    pool.shutdown(wait=True)
+    return results
+
+
+def run_on_ray(fn: Callable[..., Any], jobs: list[tuple], address: str) -> list[Any]:
+    """:func:`run_jobs` on a Ray cluster (``pip install 'cqi[ray]'``)."""
+    try:
+        import ray
+    except ImportError:
+        raise ImportError("--ray needs Ray: pip install 'cqi[ray]'") from None
+    if not ray.is_initialized():
+        try:
+            ray.init(address=None if address == "local" else address, include_dashboard=False, log_to_driver=False)
+        except (ConnectionError, RuntimeError, ValueError, TimeoutError) as e:
+            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            raise ValueError(f"--ray {address}: cannot start or reach a Ray cluster ({first})") from None
+    remote = ray.remote(num_cpus=1)(fn)
+    return ray.get([remote.remote(*job) for job in jobs])

@@ -17,7 +17,8 @@ using one never shifts another:
 ``RESTART``           the seeds of a procedure's restarts 1, 2, ... (restart 0 takes the seed itself)
 ``DERIVE_PROBE``      the random steps that derived settings are measured on
 ``JUDGE_EXPLORE``     the exploration draws of a ``Judge``'s episodes (``cqi.training.judge``)
-``REFINE``            the episode seeds and the search draws of ``cqi.refine``
+``REFINE``            the search episodes and draws of ``cqi.refine`` (one child per restart)
+``REFINE_VALIDATE``   the validation episodes of ``cqi.refine`` (their seeds and exploration)
 ====================  =========================================================================
 
 No seed (``None``) means fresh entropy from the operating system; the integer drawn is kept
@@ -45,6 +46,7 @@ RESTART = 8
 DERIVE_PROBE = 9
 JUDGE_EXPLORE = 10
 REFINE = 11
+REFINE_VALIDATE = 12
 
 
 def resolve_seed(seed: int | None) -> int:

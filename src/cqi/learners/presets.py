@@ -47,7 +47,10 @@ from cqi.training.schedules import LinearSchedule
 PRESET_FILE = "presets.toml"
 NONE, DERIVED = "none", "derived"  # the preset names that are not in the file
 SCHEDULE_KEYS = ("epsilon_start", "epsilon_end", "epsilon_fraction")
-PROCEDURE_KEYS = ("restarts", "keep_best", "select_steps", "select_epsilon", "distill_leaves")
+PROCEDURE_KEYS = (
+    "restarts", "keep_best", "select_steps", "select_epsilon", "distill_leaves", "refine_nodes", "refine_trees",
+    "refine_episodes",
+)  # fmt: skip
 TOP_KEYS = ("env", "algo", "train_steps", "made_by", "measured", "params", "schedule", "procedure", "note")
 
 PROBE_STEPS = 2_000
@@ -157,7 +160,10 @@ def is_real(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-WHOLE_SETTINGS = {"steps": 1, "epsilon_duration": 0, "restarts": 1, "select_steps": 1, "distill_leaves": 0}
+WHOLE_SETTINGS = {
+    "steps": 1, "epsilon_duration": 0, "restarts": 1, "select_steps": 1, "distill_leaves": 0, "refine_nodes": 0,
+    "refine_trees": 1, "refine_episodes": 1,
+}  # fmt: skip
 PROBABILITY_SETTINGS = ("epsilon_start", "epsilon_end", "select_epsilon")
 
 

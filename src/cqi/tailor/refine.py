@@ -32,6 +32,7 @@ machine; ``max_trees`` (a budget in judged trees) does not.
 from __future__ import annotations
 
 import math
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -41,11 +42,12 @@ import gymnasium as gym
 import numpy as np
 
 from cqi.core.checks import check_int, check_real, check_seed
-from cqi.core.seeding import REFINE, resolve_seed, stream
+from cqi.core.processes import run_jobs
+from cqi.core.seeding import REFINE, REFINE_VALIDATE, env_seed, resolve_seed, stream
 from cqi.policy.tree_policy import TreePolicy
 from cqi.tailor import shapes
 from cqi.tailor.shapes import Branch, Leaf, Path, Shape
-from cqi.training.judge import Judge
+from cqi.training.judge import Judge, remakeable
 from cqi.training.loop import check_env
 
 MOVES = ("prune", "actions", "tests", "thresholds", "split", "regrow")
@@ -88,6 +90,7 @@ class Refinement:
     engine: str = "compiled"
     search_episodes: int = 0
     validation_episodes: int = 0
+    restart: int = 0
 
     @property
     def gain(self) -> float:
@@ -121,6 +124,7 @@ class Refinement:
             nodes_before=self.nodes_before, nodes_after=self.nodes_after, moves=len(self.moves),
             trees_judged=self.trees_judged, seconds=round(self.seconds, 3), seed=self.seed, engine=self.engine,
             search_episodes=self.search_episodes, validation_episodes=self.validation_episodes,
+            restart=self.restart,
         )  # fmt: skip
 
 
@@ -212,13 +216,18 @@ class Search:
         return Leaf(action, tuple(np.mean([leaf.q for leaf in leaves], axis=0).tolist()))
 
     def prune(self) -> bool:
-        """Collapse a branch into a leaf, each action tried."""
-        candidates = [
-            (shapes.replaced(self.shape, p, self.leaf_for(s, a)), f"node {fmt(p)} -> leaf {a}")
-            for p, s in shapes.walk(self.shape)
-            if isinstance(s, Branch)
-            for a in range(self.n_actions)
-        ]
+        """A branch collapsed into a leaf (each action tried), or replaced by one of its sides."""
+        candidates = []
+        for p, s in shapes.walk(self.shape):
+            if isinstance(s, Branch):
+                candidates += [
+                    (shapes.replaced(self.shape, p, self.leaf_for(s, a)), f"node {fmt(p)} -> leaf {a}")
+                    for a in range(self.n_actions)
+                ]
+                candidates += [
+                    (shapes.replaced(self.shape, p, side), f"node {fmt(p)} -> its {name} side")
+                    for name, side in (("left", s.left), ("right", s.right))
+                ]
         return self.offer("prune", candidates)
 
     def actions(self) -> bool:
@@ -415,6 +424,7 @@ def refine(
     epsilon: float = 0.0,
     max_steps: int | None = None,
     moves: tuple[str, ...] = MOVES,
+    restart: int = 0,
     engine: str = "auto",
     workers: int | None = None,
     progress: Callable[[int], None] | None = None,
@@ -425,7 +435,9 @@ def refine(
     ``search_episodes`` and ``validation_episodes``: how many episodes judge every candidate and
     confirm a move (their seeds drawn from ``seed``, the two sets disjoint), run greedily unless
     ``epsilon`` says otherwise, and cut at ``max_steps`` (default: the environment's limit, else
-    1,000). ``seconds`` and ``max_trees`` bound the search (None: until a whole round of moves
+    1,000). ``restart`` k > 0 searches on episodes of its own (the validation episodes are the
+    seed's, the same for every restart: see :func:`refine_restarts`). ``seconds`` and
+    ``max_trees`` bound the search (None: until a whole round of moves
     changes nothing); ``moves`` picks which moves it may use. ``engine`` and ``workers`` are the
     judge's (:class:`cqi.training.judge.Judge`): compiled on environments with compiled dynamics,
     else episodes spread over processes. ``progress(n)`` hears of every ``n`` trees judged.
@@ -444,13 +456,13 @@ def refine(
     if unknown:
         raise ValueError(f"unknown moves {unknown}; the moves are {list(MOVES)}")
     seed = resolve_seed(check_seed(seed))
+    check_int("restart", restart, 0)
     started = time.monotonic()
-    rng = stream(seed, REFINE)
-    seeds = rng.choice(2**31 - 1, size=search_episodes + validation_episodes, replace=False)
+    validation_seeds, search_seeds, rng = episode_seeds(seed, restart, validation_episodes, search_episodes)
     common = dict(epsilon=epsilon, max_steps=max_steps, engine=engine, workers=workers)
     with (
-        Judge(env, seeds[:search_episodes], explore_seed=int(rng.integers(2**63)), **common) as search,
-        Judge(env, seeds[search_episodes:], explore_seed=int(rng.integers(2**63)), **common) as validation,
+        Judge(env, search_seeds, explore_seed=int(rng.integers(2**63)), **common) as search,
+        Judge(env, validation_seeds, explore_seed=env_seed(seed, REFINE_VALIDATE), **common) as validation,
     ):
         deadline = started + seconds if seconds is not None else math.inf
         state = Search(search, validation, policy.n_actions, max_nodes, rng, deadline, max_trees, progress)
@@ -472,9 +484,67 @@ def refine(
         policy=refined, before=before, after=state.v, search_before=search_before, search_after=state.s,
         nodes_before=policy.n_nodes, nodes_after=refined.n_nodes, moves=state.moves, trees_judged=state.judged,
         seconds=time.monotonic() - started, seed=seed, engine=search.engine, search_episodes=search_episodes,
-        validation_episodes=validation_episodes,
+        validation_episodes=validation_episodes, restart=restart,
     )  # fmt: skip
     return with_refine_record(result, policy)
+
+
+def refine_restarts(
+    policy: TreePolicy,
+    env: gym.Env,
+    *,
+    restarts: int,
+    workers: int | None = None,
+    ray: str | None = None,
+    **settings: Any,
+) -> Refinement:
+    """``restarts`` independent refinements of ``policy`` (restart k searches on episodes of its
+    own; all confirm on the same validation episodes), the best on validation kept (ties: fewer
+    nodes, then the earlier restart). They run in ``workers`` processes at once (None: one per
+    core), each environment made again from ``env.spec``, or as Ray tasks (``ray``: an address,
+    "auto" or "local"); an environment that cannot be made again (not from the registry, or wrapped)
+    refines in this process, one restart after the other. ``settings``: those of :func:`refine`."""
+    check_int("restarts", restarts, 1)
+    if workers is not None:
+        check_int("workers", workers, 1)
+    settings.setdefault("seed", None)
+    settings["seed"] = resolve_seed(check_seed(settings["seed"]))
+    n = workers or os.cpu_count() or 1
+    if restarts == 1 or (ray is None and (n == 1 or not remakeable(env))):
+        results = [refine(policy, env, restart=k, **settings) for k in range(restarts)]
+    else:
+        settings["workers"] = 1  # one thread per restart: the restarts are the parallel part
+        jobs = [(policy, env.spec, settings, k) for k in range(restarts)]
+        results = run_jobs(refine_in_worker, jobs, n, ray)
+    return max(results, key=lambda r: (r.after, -r.nodes_after, -r.restart))
+
+
+def refine_in_worker(policy: TreePolicy, spec: Any, settings: dict[str, Any], restart: int) -> Refinement:
+    """One restart of :func:`refine_restarts`, in a worker process."""
+    if spec.id not in gym.registry:  # registered in the parent at run time
+        gym.registry[spec.id] = spec
+    env = gym.make(spec)
+    try:
+        return refine(policy, env, restart=restart, **settings)
+    finally:
+        env.close()
+
+
+def episode_seeds(
+    seed: int, restart: int, n_validation: int, n_search: int
+) -> tuple[np.ndarray, np.ndarray, np.random.Generator]:
+    """The validation episodes' seeds (the seed's own), the search episodes' (restart ``restart``'s,
+    none of them a validation seed) and the search's generator."""
+    validation = stream(seed, REFINE_VALIDATE).choice(2**31 - 1, size=n_validation, replace=False)
+    rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(seed, spawn_key=(REFINE, restart))))
+    taken = set(validation.tolist())
+    search: list[int] = []
+    while len(search) < n_search:
+        for s in rng.choice(2**31 - 1, size=n_search, replace=False).tolist():
+            if s not in taken and len(search) < n_search:
+                taken.add(s)
+                search.append(s)
+    return validation, np.array(search, dtype=np.int64), rng
 
 
 def with_refine_record(result: Refinement, given: TreePolicy) -> Refinement:

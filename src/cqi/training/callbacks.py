@@ -49,6 +49,13 @@ class Callback:
     def on_training_end(self, agent: TreeLearner) -> None:
         """After the last step of a ``learn`` call."""
 
+    def absorb(self, other: Callback) -> None:
+        """Take in what a copy of this callback saw in a worker process (restarts that train in
+        parallel each get a copy, absorbed afterwards in restart order). A callback that does not
+        override this must watch the learners itself, and makes the restarts run one after the
+        other."""
+        raise NotImplementedError(f"{type(self).__name__} cannot take in a copy's observations")
+
 
 class CallbackList(Callback):
     def __init__(self, callbacks: Sequence[Callback]) -> None:
@@ -131,3 +138,8 @@ class EpisodeLog(Callback):
         self.nodes.extend(progress.episode_nodes.tolist())
         self.split_steps.extend(progress.split_steps.tolist())
         return None
+
+    def absorb(self, other: Callback) -> None:
+        assert isinstance(other, EpisodeLog)
+        for name in ("rewards", "lengths", "end_steps", "nodes", "split_steps"):
+            getattr(self, name).extend(getattr(other, name))

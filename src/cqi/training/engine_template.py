@@ -220,7 +220,7 @@ def trace_episodes(
                 explored = explore_action(epsilon, us[e, steps], n_actions)
                 if explored >= 0:
                     a = explored
-            reward, outcome = env_step(state, params, a, obs)
+            _, outcome = env_step(state, params, a, obs)
             steps += 1
             if outcome != RUNNING:
                 break

@@ -118,9 +118,8 @@ def engine_source(step: tuple[str, str], reset: tuple[str, str], key: str) -> st
 
 
 def engine_for(dynamics: CompiledDynamics) -> ModuleType | None:
-    """The compiled loops for ``dynamics`` (``train_chunk``, ``evaluate_chunk``,
-    ``random_chunk``, ``judge_episodes``, ``trace_episodes``), generated and imported on first use; None when its functions cannot be
-    imported by name."""
+    """The compiled loops for ``dynamics`` (every loop of :data:`LOOPS`), generated and imported
+    on first use; None when its functions cannot be imported by name."""
     step = importable(dynamics.step)
     reset = importable(dynamics.reset if dynamics.reset is not None else no_reset)
     if step is None or reset is None:

@@ -46,6 +46,7 @@ class KeepBest(Callback):
         self.best_small_check = -1  # its index in ``history``
         self.best_result: Any = None
         self.history: list[tuple[int, float, int]] = []
+        self.history_lengths: list[int] = []  # checks per learn() call watched (per restart)
         self._last = -(10**18)
         self._checked_last = False
 
@@ -60,6 +61,9 @@ class KeepBest(Callback):
         reward = result.mean_episode_reward
         reward = -np.inf if reward != reward else reward  # no episode ended: the worst
         self.history.append((agent.num_timesteps, reward, policy.n_nodes))
+        if not self.history_lengths:
+            self.history_lengths.append(0)
+        self.history_lengths[-1] += 1
         if self.best_policy is None or (reward, -policy.n_nodes) > (self.best_reward, -self.best_policy.n_nodes):
             self.best_policy, self.best_result = policy, result
         small = self.max_nodes is not None and policy.n_nodes <= self.max_nodes
@@ -77,7 +81,27 @@ class KeepBest(Callback):
         r = self.best_result.mean_episode_reward
         return -np.inf if r != r else r
 
+    def absorb(self, other: KeepBest) -> None:
+        """Take in the checks of a judge with the same settings that watched the next learners
+        (a restart trained in another process): afterwards this judge holds what it would hold
+        had it watched them itself."""
+        offset = len(self.history)
+        self.history += other.history
+        self.history_lengths += other.history_lengths
+        if other.best_policy is not None and (
+            self.best_policy is None
+            or (other.best_reward, -other.best_policy.n_nodes) > (self.best_reward, -self.best_policy.n_nodes)
+        ):
+            self.best_policy, self.best_result = other.best_policy, other.best_result
+        if other.best_small is not None and (
+            self.best_small is None
+            or (other.best_small_reward, -other.best_small.n_nodes) > (self.best_small_reward, -self.best_small.n_nodes)
+        ):
+            self.best_small, self.best_small_reward = other.best_small, other.best_small_reward
+            self.best_small_check = offset + other.best_small_check
+
     def on_training_start(self, agent: TreeLearner, total_timesteps: int) -> None:
+        self.history_lengths.append(0)
         self._last = agent.num_timesteps
         self._checked_last = False  # whether this training's latest tree has been judged
 
