@@ -145,3 +145,31 @@ def test_a_tree_kept_within_the_budget_records_where_it_was_seen(monkeypatch):
     assert out.chosen["within_budget"] and not out.chosen["distilled"]
     seen = [c for c in out.checks if (c[0], c[1]) == (out.chosen["restart"], out.chosen["step"])]
     assert len(seen) == 1 and seen[0][3] == out.policy.n_nodes <= 7 and seen[0][2] == out.chosen["select_reward"]
+
+
+def test_restarts_trained_apart_give_what_one_after_the_other_gives():
+    """Restarts in worker processes, each with a copy of the judge and of the episode log, taken in
+    afterwards in restart order: the same tree, checks, choice and log as serial training."""
+    from cqi.training.callbacks import EpisodeLog
+
+    p = Procedure(steps=20_000, epsilon_duration=4_000, restarts=3, keep_best=True, select_steps=2_000,
+                  distill_leaves=2)  # fmt: skip
+    logs = EpisodeLog(), EpisodeLog()
+    serial = run_procedure(p, EnvChoice(ENV), PARAMS, seed=9, workers=1, callback=logs[0])
+    apart = run_procedure(p, EnvChoice(ENV), PARAMS, seed=9, workers=2, callback=logs[1])
+    assert serial.policy.to_dict() == apart.policy.to_dict()
+    assert serial.checks == apart.checks and serial.chosen == apart.chosen
+    assert [a.policy for a in serial.learners] == [a.policy for a in apart.learners]
+    assert logs[0] == logs[1] and len(logs[0].rewards) > 0
+
+
+def test_a_callback_that_cannot_be_copied_keeps_the_restarts_together():
+    seen = []
+
+    class Watcher(cqi.Callback):
+        def on_training_start(self, agent, total_timesteps):
+            seen.append(agent.seed)
+
+    p = Procedure(steps=5_000, epsilon_duration=1_000, restarts=2, select_steps=1_000)
+    run_procedure(p, EnvChoice(ENV), PARAMS, seed=1, workers=2, callback=Watcher())
+    assert seen == [1, restart_seed(1, 1)]  # it watched both restarts itself, in this process

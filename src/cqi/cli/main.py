@@ -18,6 +18,7 @@ from cqi.cli.experiment_commands import add_commands as add_experiment_commands
 from cqi.cli.policy_commands import add_commands as add_policy_commands
 from cqi.cli.run_commands import add_commands as add_run_commands
 from cqi.cli.studio_command import add_commands as add_studio_commands
+from cqi.cli.tailor_commands import add_commands as add_tailor_commands
 from cqi.errors import PolicyFormatError
 from cqi.experiments.store import StoreError
 from cqi.version import __version__
@@ -30,6 +31,7 @@ def build_parser() -> OneLineParser:
     add_run_commands(sub)
     add_experiment_commands(sub)
     add_policy_commands(sub)
+    add_tailor_commands(sub)
     add_studio_commands(sub)
     return parser
 

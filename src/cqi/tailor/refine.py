@@ -107,15 +107,10 @@ class Refinement:
                 f"{self.search_before:.2f}",
                 f"{self.search_after:.2f}",
             ),
-            (
-                f"validation return ({self.validation_episodes} episodes)",
-                f"{self.before:.2f}",
-                f"{self.after:.2f}",
-            ),
+            (f"validation return ({self.validation_episodes} others)", f"{self.before:.2f}", f"{self.after:.2f}"),
         ]
         width = [max(len(r[i]) for r in rows) for i in range(3)]
-        episodes = f"(search: {self.search_episodes} episodes, validation: {self.validation_episodes} others)"
-        return episodes + "\n" + "\n".join(f"{r[0]:<{width[0]}}  {r[1]:>{width[1]}}  {r[2]:>{width[2]}}" for r in rows)
+        return "\n".join(f"{r[0]:<{width[0]}}  {r[1]:>{width[1]}}  {r[2]:>{width[2]}}" for r in rows)
 
     def record(self) -> dict[str, Any]:
         """JSON-ready summary (for a policy's metadata and metrics.json)."""
