@@ -1,13 +1,17 @@
-"""Distillation: a small tree refitted to a learnt tree's decisions (non-additive tree building).
+"""Distillation: a small tree fitted to a teacher's decisions (VIPER-style DAgger, non-additive tree building).
 
-CQI only ever adds nodes; early splits made while exploration was mostly random stay forever.
-``distill`` rebuilds instead: it fits a tree of at most ``max_leaves`` leaves (CART, best first,
-:mod:`cqi.tailor.fit`) to the teacher's greedy actions on the states the teacher visits, then,
-round after round, on the states the *student* visits too, labelled by the teacher (DAgger,
-Ross et al. 2011), and keeps the round whose student does best on separate validation episodes.
-No neural network is involved: the teacher is the learnt tree. Each state may be weighted by
-what a wrong action would cost there according to the teacher's Q values (``weights="q_gap"``);
-uniform weights are the default (they did as well or better in our measurements).
+The teacher is anything that acts (:mod:`cqi.tailor.teachers`): a learnt tree, a plain function
+``obs -> action``, a Stable-Baselines3 model, a controller with SB3's ``predict``. ``distill``
+fits a tree of at most ``max_leaves`` leaves (CART, best first, :mod:`cqi.tailor.fit`) to the
+teacher's actions on the states the teacher visits, then, round after round, on the states the
+*student* visits too, labelled by the teacher (DAgger, Ross et al. 2011), and keeps the round
+whose student does best on separate validation episodes.
+
+Each state may be weighted by what acting wrongly there would cost according to the teacher's Q
+values: VIPER's weight (Bastani et al. 2018), the teacher's largest Q minus its smallest at the
+state (``weights="viper"``, the default for a teacher with Q values: a TreePolicy's leaves, an
+SB3 DQN, an object with ``q_values``), or its best Q minus its second best (``"q_gap"``). Uniform
+weights (``"uniform"``) are the default for a teacher without Q values.
 
 It is lossy and says how much: the result carries the teacher's and the student's validation
 returns and their agreement on the data. (``TreePolicy.simplify`` is the lossless one.)
@@ -24,9 +28,13 @@ import numpy as np
 
 from cqi.core.checks import check_int, check_real, check_seed
 from cqi.core.seeding import DISTILL_ROLLOUT, DISTILL_VALIDATE, env_seed, resolve_seed, stream
-from cqi.policy.tree_policy import TreePolicy, leaves_of
+from cqi.learners.base import env_names
+from cqi.policy.tree_policy import TreePolicy, default_names, leaves_of
 from cqi.tailor.fit import fit_tree
+from cqi.tailor.teachers import Teacher, as_teacher
 from cqi.training.evaluation import evaluate
+from cqi.training.loop import check_env, env_record
+from cqi.version import __version__
 
 
 @dataclass(frozen=True)
@@ -65,34 +73,41 @@ def rollout_states(policy: Any, env: gym.Env, steps: int, epsilon: float, rng: n
     return states
 
 
-def student_policy(teacher: TreePolicy, X: np.ndarray, arrays: tuple, weights: np.ndarray) -> TreePolicy:
+def student_policy(
+    teacher: Teacher, X: np.ndarray, arrays: tuple, weights: np.ndarray, names: tuple[list[str], list[str]]
+) -> TreePolicy:
     """The fitted tree as a TreePolicy: each node's Q the teacher's Q averaged over the states
-    that reach it (so that learning can go on from it), visits the share of its parent's."""
+    that reach it when the teacher has Q values (so that learning can go on from it), else 0;
+    visits the share of its parent's."""
     feature, threshold, left, right, action, members = arrays
-    teacher_q = teacher.q[
-        leaves_of(teacher.feature, teacher.threshold, teacher.children_left, teacher.children_right, X)
-    ]
-    q = np.array([np.average(teacher_q[rows], axis=0, weights=weights[rows]) for rows in members])
+    if teacher.has_q_values:
+        teacher_q = teacher.q_values(X)
+        q = np.array([np.average(teacher_q[rows], axis=0, weights=weights[rows]) for rows in members])
+    else:
+        q = np.zeros((len(feature), teacher.n_actions))
     visits = np.ones(len(feature))
     for node in np.flatnonzero(feature >= 0):
         total = len(members[node])
         visits[left[node]] = len(members[left[node]]) / total
         visits[right[node]] = len(members[right[node]]) / total
     return TreePolicy(
-        feature, threshold, left, right, q, action=action, visits=visits,
-        feature_names=teacher.feature_names, action_names=teacher.action_names,
+        feature, threshold, left, right, q, action=action, visits=visits, feature_names=names[0],
+        action_names=names[1],
     )  # fmt: skip
 
 
+WEIGHTS = ("auto", "uniform", "viper", "q_gap")
+
+
 def distill(
-    teacher: TreePolicy,
+    teacher: TreePolicy | Any,
     env: gym.Env,
     *,
     max_leaves: int,
     states: int = 30_000,
     rounds: int = 4,
     exploration: float = 0.1,
-    weights: str = "uniform",
+    weights: str = "auto",
     validation_steps: int = 20_000,
     validation_epsilon: float = 0.0,
     seed: int | None = None,
@@ -100,36 +115,48 @@ def distill(
     """A tree of at most ``max_leaves`` leaves (``2 * max_leaves - 1`` nodes, fewer after the
     lossless ``simplify``) that acts as ``teacher`` does, fitted by DAgger on ``env``.
 
-    Round 0 fits the teacher's greedy actions on ``states`` states of the teacher's own episodes
-    (epsilon-greedy at ``exploration``, for variety); each later round adds ``states // 2``
-    states of the current student's episodes, labelled by the teacher, and refits on all. Every
-    round's student is evaluated for ``validation_steps`` steps at ``validation_epsilon`` (default
-    greedy; the same seed for all, not the rollouts'); the best return wins, ties to the smaller
-    tree. ``seed`` gives every draw (:mod:`cqi.core.seeding`).
+    ``teacher``: a TreePolicy, a callable ``obs -> action``, an object with SB3's ``predict``, or
+    a teacher's name (:mod:`cqi.tailor.teachers`). Round 0 fits the teacher's actions on
+    ``states`` states of the teacher's own episodes (epsilon-greedy at ``exploration``, for
+    variety); each later round adds ``states // 2`` states of the current student's episodes,
+    labelled by the teacher, and refits on all. Every round's student is evaluated for
+    ``validation_steps`` steps at ``validation_epsilon`` (default greedy; the same seed for all,
+    not the rollouts'); the best return wins, ties to the smaller tree. ``weights``: see the
+    module docstring (``"auto"``: VIPER's when the teacher has Q values, else uniform). ``seed``
+    gives every draw (:mod:`cqi.core.seeding`).
     """
-    if not isinstance(teacher, TreePolicy):
-        raise TypeError(f"distill needs a TreePolicy teacher, got {type(teacher).__name__}")
     check_int("max_leaves", max_leaves, 1)
     check_int("states", states, 1)
     check_int("rounds", rounds, 0)
     check_real("exploration", exploration, 0.0, 1.0)
     check_int("validation_steps", validation_steps, 1)
     check_real("validation_epsilon", validation_epsilon, 0.0, 1.0)
-    if weights not in ("uniform", "q_gap"):
-        raise ValueError(f"weights must be 'uniform' or 'q_gap', got {weights!r}")
+    if weights not in WEIGHTS:
+        raise ValueError(f"weights must be one of {', '.join(map(repr, WEIGHTS))}, got {weights!r}")
+    guide = as_teacher(teacher, env)
+    if weights == "auto":
+        weights = "viper" if guide.has_q_values else "uniform"
+    if weights != "uniform" and not guide.has_q_values:
+        raise ValueError(f"weights={weights!r} needs a teacher with Q values; {guide.name} has none: use 'uniform'")
+    if isinstance(teacher, TreePolicy):
+        check_env(teacher, env)
+        names = (teacher.feature_names, teacher.action_names)
+    else:
+        names = env_feature_and_action_names(env)
     seed = resolve_seed(check_seed(seed))
     rng = stream(seed, DISTILL_ROLLOUT)
     validation_seed = env_seed(seed, DISTILL_VALIDATE)
     validation = dict(steps=validation_steps, epsilon=validation_epsilon, seed=validation_seed)
-    teacher_reward = evaluate(teacher, env, **validation).mean_episode_reward
-    X = rollout_states(teacher, env, states, exploration, rng)
+    judged = teacher if isinstance(teacher, TreePolicy) else guide
+    teacher_reward = evaluate(judged, env, **validation).mean_episode_reward
+    X = rollout_states(guide, env, states, exploration, rng)
+    y = guide.actions(X)
     best: tuple[tuple[float, int], TreePolicy, int, float] | None = None
     log = []
     for k in range(rounds + 1):
-        y = np.asarray(teacher.predict(X)[0], dtype=np.int64)
-        w = np.ones(len(y)) if weights == "uniform" else q_gap(teacher, X)
-        arrays = fit_tree(X, y, w, teacher.n_actions, max_leaves)
-        student = student_policy(teacher, X, arrays, w).simplify()
+        w = state_weights(guide, X, weights)
+        arrays = fit_tree(X, y, w, guide.n_actions, max_leaves)
+        student = student_policy(guide, X, arrays, w, names).simplify()
         agreement = float(np.mean(student.predict(X)[0] == y))
         reward = evaluate(student, env, **validation).mean_episode_reward
         log.append(dict(round=k, states=len(X), agreement=agreement, reward=reward, nodes=student.n_nodes))
@@ -137,15 +164,23 @@ def distill(
         if best is None or key > best[0]:
             best = (key, student, k, agreement)
         if k < rounds:
-            X = np.concatenate([X, rollout_states(student, env, max(1, states // 2), exploration, rng)])
+            more = rollout_states(student, env, max(1, states // 2), exploration, rng)
+            X, y = np.concatenate([X, more]), np.concatenate([y, guide.actions(more)])
     assert best is not None
     _, student, chosen, agreement = best
     record = dict(
-        edit="distill", teacher_nodes=teacher.n_nodes, max_leaves=max_leaves, nodes_after=student.n_nodes,
-        chosen_round=chosen, agreement=agreement, teacher_reward=teacher_reward, student_reward=best[0][0], seed=seed,
+        edit="distill", teacher=guide.name, teacher_nodes=teacher.n_nodes if isinstance(teacher, TreePolicy) else None,
+        max_leaves=max_leaves, nodes_after=student.n_nodes, chosen_round=chosen, agreement=agreement,
+        teacher_reward=teacher_reward, student_reward=best[0][0], weights=weights, seed=seed,
     )  # fmt: skip
-    metadata = copy.deepcopy(teacher.metadata)
-    metadata["edits"] = [*metadata.get("edits", []), record] if isinstance(metadata.get("edits"), list) else [record]
+    if isinstance(teacher, TreePolicy):
+        metadata = copy.deepcopy(teacher.metadata)
+    else:
+        metadata = {"teacher": guide.name, "cqi_version": __version__}
+        if (made := env_record(env)) is not None:
+            metadata["env"] = made
+    edits = metadata.get("edits")
+    metadata["edits"] = [*edits, record] if isinstance(edits, list) else [record]
     student = TreePolicy(
         student.feature, student.threshold, student.children_left, student.children_right, student.q,
         action=student.action, visits=student.visits, feature_names=student.feature_names,
@@ -154,10 +189,37 @@ def distill(
     return Distillation(student, teacher_reward, best[0][0], agreement, chosen, log)
 
 
-def q_gap(teacher: TreePolicy, X: np.ndarray) -> np.ndarray:
-    """Per state, what acting otherwise than the teacher would cost by the teacher's own Q
-    values: its leaf's best Q minus its second best (a small floor keeps every state in)."""
-    leaves = leaves_of(teacher.feature, teacher.threshold, teacher.children_left, teacher.children_right, X)
-    q = np.sort(teacher.q[leaves], axis=1)
-    gap = q[:, -1] - (q[:, -2] if q.shape[1] > 1 else q[:, -1])
+def state_weights(teacher: Teacher, X: np.ndarray, weights: str) -> np.ndarray:
+    """Each state's weight in the fit (see the module docstring)."""
+    if weights == "uniform":
+        return np.ones(len(X))
+    return gap_weights(teacher.q_values(X), weights)
+
+
+def gap_weights(q: np.ndarray, weights: str) -> np.ndarray:
+    """``"viper"``: each row's largest Q minus its smallest; ``"q_gap"``: its best minus its second
+    best. A small floor keeps every state in the fit."""
+    q = np.sort(q, axis=1)
+    if weights == "viper":
+        gap = q[:, -1] - q[:, 0]
+    else:
+        gap = q[:, -1] - (q[:, -2] if q.shape[1] > 1 else q[:, -1])
     return np.maximum(gap, 1e-6 * max(float(gap.max(initial=0.0)), 1e-12))
+
+
+def q_gap(teacher: TreePolicy, X: np.ndarray) -> np.ndarray:
+    """Per state, the tree's best Q minus its second best there (``weights="q_gap"``)."""
+    leaves = leaves_of(teacher.feature, teacher.threshold, teacher.children_left, teacher.children_right, X)
+    return gap_weights(teacher.q[leaves], "q_gap")
+
+
+def env_feature_and_action_names(env: gym.Env) -> tuple[list[str], list[str]]:
+    """The environment's feature and action names (its own, or those documented for Gymnasium's),
+    else ``x0..`` and ``a0..``."""
+    n_features, n_actions = int(env.observation_space.shape[0]), int(env.action_space.n)
+    features = env_names(env, "feature_names")
+    actions = env_names(env, "action_names")
+    return (
+        features if features and len(features) == n_features else default_names("x", n_features),
+        actions if actions and len(actions) == n_actions else default_names("a", n_actions),
+    )

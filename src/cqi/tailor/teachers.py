@@ -1,0 +1,208 @@
+"""Teachers: anything that acts, as distillation asks it to.
+
+:func:`cqi.distill` learns a tree from a teacher's decisions. A teacher may be
+
+* a :class:`~cqi.TreePolicy` (its Q values come along);
+* a plain callable ``obs -> action``;
+* an object with a Stable-Baselines3-style ``predict(obs, state=None, episode_start=None,
+  deterministic=True) -> (action, state)`` (an SB3 model, or a controller written that way); an
+  object that also has ``q_values(obs)`` (the Q value of every action) offers Q values;
+* a name: ``"gymnasium:lunar_lander.heuristic"`` (Gymnasium's own LunarLander controller), or
+  ``"MODULE:ATTR"``, the callable or object ``ATTR`` of the importable module ``MODULE``.
+
+:func:`as_teacher` wraps any of them in a :class:`Teacher`, which labels batches of states (in one
+call when the teacher takes batches, else state by state), checks every action against the
+environment's action space, and turns a teacher's own error into one clear ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from cqi.policy.tree_policy import TreePolicy, leaves_of
+
+NAMED = ("gymnasium:lunar_lander.heuristic",)
+
+
+class Teacher:
+    """A teacher's actions (and Q values, when it has them) for states of ``env``.
+
+    ``predict`` has SB3's shape, so :func:`cqi.evaluate` judges a teacher like any policy.
+    """
+
+    def __init__(
+        self,
+        act: Callable[[np.ndarray], Any],
+        env: gym.Env,
+        name: str,
+        *,
+        batch_act: Callable[[np.ndarray], Any] | None = None,
+        q_values: Callable[[np.ndarray], Any] | None = None,
+    ) -> None:
+        if not isinstance(env.action_space, gym.spaces.Discrete) or int(env.action_space.start) != 0:
+            raise ValueError(
+                f"distillation needs a Discrete action space starting at 0, got {env.action_space} "
+                "(wrap the environment in a gymnasium.ActionWrapper)"
+            )
+        self._act, self._batch_act, self._q = act, batch_act, q_values
+        self.name = name
+        self.n_actions = int(env.action_space.n)
+
+    @property
+    def has_q_values(self) -> bool:
+        return self._q is not None
+
+    def action(self, obs: np.ndarray) -> int:
+        """The teacher's action in one state, checked."""
+        return self._checked(self._call(self._act, obs), obs)
+
+    def actions(self, X: np.ndarray) -> np.ndarray:
+        """The teacher's actions in the states ``X`` (rows), checked."""
+        if self._batch_act is not None:
+            out = np.asarray(self._call(self._batch_act, X))
+            if out.shape == (len(X),):
+                return np.array([self._checked(a, x) for a, x in zip(out.tolist(), X, strict=True)], dtype=np.int64)
+        return np.array([self.action(x) for x in X], dtype=np.int64)
+
+    def q_values(self, X: np.ndarray) -> np.ndarray:
+        """The teacher's Q value of every action in the states ``X``, shape (n, actions)."""
+        assert self._q is not None
+        q = np.asarray(self._call(self._q, X), dtype=np.float64)
+        if q.shape != (len(X), self.n_actions):
+            rows = [np.asarray(self._call(self._q, x), dtype=np.float64).reshape(-1) for x in X]
+            q = np.array(rows)
+        if q.shape != (len(X), self.n_actions) or not np.isfinite(q).all():
+            raise ValueError(
+                f"the teacher {self.name}'s q_values must give {self.n_actions} finite values per state, got shape "
+                f"{q.shape}"
+            )
+        return q
+
+    def predict(
+        self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[Any, None]:
+        obs = np.asarray(observation)
+        if obs.ndim == 2:
+            return self.actions(obs), None
+        return self.action(obs), None
+
+    def _call(self, fn: Callable[[np.ndarray], Any], x: np.ndarray) -> Any:
+        try:
+            return fn(x)
+        except Exception as e:  # the teacher's own error, said in one line
+            shown = np.array2string(np.asarray(x), precision=4, threshold=8)
+            raise ValueError(f"the teacher {self.name} raised {type(e).__name__}: {e} (on the state {shown})") from e
+
+    def _checked(self, action: Any, obs: np.ndarray) -> int:
+        a = whole_number(action)
+        if a is None or not 0 <= a < self.n_actions:
+            shown = np.array2string(np.asarray(obs), precision=4, threshold=8)
+            raise ValueError(
+                f"the teacher {self.name} gave the action {action!r} for the state {shown}, which is not in the "
+                f"environment's action space Discrete({self.n_actions}); a teacher must give one of its actions"
+            )
+        return a
+
+
+def whole_number(action: Any) -> int | None:
+    """``action`` as an int when it is one value that is a whole number (an int, a bool, a float
+    such as 2.0, or a one-element array of those), else None."""
+    value = np.asarray(action)
+    if value.size != 1:
+        return None
+    v = value.reshape(-1)[0]
+    if np.issubdtype(value.dtype, np.integer) or value.dtype == np.bool_:
+        return int(v)
+    if np.issubdtype(value.dtype, np.floating) and np.isfinite(v) and float(v).is_integer():
+        return int(v)
+    return None
+
+
+def as_teacher(teacher: Any, env: gym.Env) -> Teacher:
+    """``teacher`` (see the module docstring) as a :class:`Teacher` for ``env``."""
+    if isinstance(teacher, Teacher):
+        return teacher
+    if isinstance(teacher, str):
+        return as_teacher(named_teacher(teacher, env), env)
+    if isinstance(teacher, TreePolicy):
+        return tree_teacher(teacher, env)
+    if is_sb3_model(teacher):
+        from cqi.tailor.sb3 import sb3_teacher
+
+        return sb3_teacher(teacher, env)
+    q = getattr(teacher, "q_values", None)
+    q = q if callable(q) else None
+    predict = getattr(teacher, "predict", None)
+    if callable(predict):
+        # One state at a time: an object written for one observation may index a batch wrongly
+        # and still return an array of the right length.
+        return Teacher(lambda x: predict(x, deterministic=True)[0], env, type(teacher).__name__, q_values=q)
+    if callable(teacher):
+        name = getattr(teacher, "__name__", type(teacher).__name__)
+        return Teacher(teacher, env, name, q_values=q)
+    raise TypeError(
+        f"a teacher is a TreePolicy, a callable obs -> action, an object with predict(obs) -> (action, state), or a "
+        f"name such as 'MODULE:ATTR'; got {type(teacher).__name__}"
+    )
+
+
+def is_sb3_model(teacher: Any) -> bool:
+    """Whether ``teacher`` is a Stable-Baselines3 model (checked without importing SB3)."""
+    sb3 = sys.modules.get("stable_baselines3")
+    return sb3 is not None and isinstance(teacher, sb3.common.base_class.BaseAlgorithm)
+
+
+def tree_teacher(policy: TreePolicy, env: gym.Env) -> Teacher:
+    """A tree as a teacher: its actions, and its leaves' Q values."""
+
+    def q(X: np.ndarray) -> np.ndarray:
+        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+        return policy.q[leaves_of(policy.feature, policy.threshold, policy.children_left, policy.children_right, X)]
+
+    def batch(X: np.ndarray) -> np.ndarray:
+        return policy.predict(np.asarray(X, dtype=np.float64))[0]
+
+    return Teacher(lambda x: policy.predict(np.asarray(x, dtype=np.float64))[0], env, "TreePolicy",
+                   batch_act=batch, q_values=q)  # fmt: skip
+
+
+def named_teacher(name: str, env: gym.Env) -> Any:
+    """The teacher a name gives (see the module docstring)."""
+    if name == "gymnasium:lunar_lander.heuristic":
+        return lunar_lander_heuristic(env)
+    module_name, colon, attribute = name.partition(":")
+    if not colon or not module_name or not attribute:
+        raise ValueError(f"a teacher's name is MODULE:ATTR or one of {', '.join(NAMED)}; got {name!r}")
+    try:
+        found: Any = importlib.import_module(module_name)
+    except ImportError as e:
+        raise ValueError(f"teacher {name!r}: cannot import the module {module_name!r} ({e})") from None
+    for part in attribute.split("."):
+        if not hasattr(found, part):
+            raise ValueError(f"teacher {name!r}: {module_name} has no {attribute!r}")
+        found = getattr(found, part)
+    return found
+
+
+def lunar_lander_heuristic(env: gym.Env) -> Callable[[np.ndarray], int]:
+    """Gymnasium's own LunarLander controller (``lunar_lander.heuristic(env, s)``) as ``obs ->
+    action`` for ``env``, a discrete LunarLander."""
+    try:
+        from gymnasium.envs.box2d.lunar_lander import LunarLander, heuristic
+    except ImportError:
+        raise ImportError("the LunarLander heuristic needs Box2D: pip install 'cqi[box2d]'") from None
+    lander = env.unwrapped
+    if not isinstance(lander, LunarLander) or lander.continuous:
+        raise ValueError(f"gymnasium:lunar_lander.heuristic teaches a discrete LunarLander, not {env.spec or env}")
+
+    def heuristic_action(obs: np.ndarray) -> int:
+        return int(heuristic(lander, np.asarray(obs)))
+
+    heuristic_action.__name__ = "gymnasium:lunar_lander.heuristic"
+    return heuristic_action
