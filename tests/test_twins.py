@@ -6,6 +6,7 @@ state agrees exactly."""
 from __future__ import annotations
 
 import copy
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -13,8 +14,10 @@ import pytest
 
 import cqi  # noqa: F401  (the package under test)
 from cqi.envs.compiled import RUNNING, dynamics_for
-from cqi.envs.twins import agrees
+from cqi.envs.twins import PROBE_ACTIONS, agrees, probe_table
 from cqi.envs.twins.acrobot import acrobot_twin
+from cqi.envs.twins.mountain_car_continuous import P_POWER, mountain_car_continuous_twin, read_mountain_car_continuous
+from cqi.envs.twins.pendulum import P_K_SIN, pendulum_twin, read_pendulum
 from cqi.training.fused import fused_chain
 
 # Per episode, either uniformly random actions or a controller that makes episodes end the other
@@ -111,3 +114,209 @@ def test_a_twin_that_disagrees_is_never_used():
 
     assert not agrees(copy.deepcopy(env.unwrapped), wrong)
     assert agrees(copy.deepcopy(env.unwrapped), cartpole_twin)
+
+
+# -- continuous actions: Pendulum and MountainCarContinuous, acting from a table of actions ----
+
+
+def action_table(rng: np.random.Generator, n: int, low: float, high: float) -> np.ndarray:
+    """``n`` random float32 actions (as float64), most within [low, high] and about a fifth
+    beyond it (up to three times its width), with the bounds themselves and the float32 numbers
+    next to them sprinkled in: where Gymnasium's clipping and its float32 comparisons decide."""
+    width = high - low
+    table = rng.uniform(low, high, n)
+    beyond = rng.random(n) < 0.2
+    table[beyond] = rng.uniform(low - width, high + width, int(beyond.sum()))
+    edges = [low, high, *np.nextafter(np.float32([low, high]), np.float32([-np.inf, np.inf]))]
+    edges += list(np.nextafter(np.float32([low, high]), np.float32([np.inf, -np.inf])))
+    pick = rng.random(n) < 0.02
+    table[pick] = rng.choice(np.array(edges, dtype=np.float64), int(pick.sum()))
+    return table.astype(np.float32).astype(np.float64)
+
+
+def pendulum_state(env) -> tuple:
+    last_u = env.last_u
+    return (env.state.dtype, env.state.tolist(), None if last_u is None else (type(last_u), float(last_u)))
+
+
+def car_state(env) -> tuple:
+    return (env.state.dtype, env.state.tolist())
+
+
+# Per environment: the bound of the actions, the controllers (each the index of a row in
+# CONTROL_ROWS given the observation), what reads the environment object's state exactly
+# (values, dtypes, last_u) and what reads it as the twin's state.
+CONTROL_ROWS = np.array([1.0, -1.0, 0.3, -0.3, 2.0, -2.0, 1.5, -1.5])
+CONTINUOUS = {
+    "Pendulum-v1": (
+        "max_torque",
+        [lambda obs: 4 if obs[2] > 0 else 5, lambda obs: 6 if obs[2] > 0 else 7],  # pump: to the speed limit
+        pendulum_state,
+        read_pendulum,
+    ),
+    "MountainCarContinuous-v0": (
+        "max_action",
+        [lambda obs: 0 if obs[1] > 0 else 1, lambda obs: 2 if obs[1] > 0 else 3, lambda obs: 6 if obs[1] > 0 else 7],
+        car_state,
+        read_mountain_car_continuous,
+    ),
+}
+
+
+def drive_continuous(env_id: str, steps: int, seed: int, change=None, **make) -> dict[str, int]:
+    """Gymnasium and the twin side by side: step i acts with row i of a table of random actions,
+    or, in about half the episodes, a controller picks one of CONTROL_ROWS; everything compared."""
+    real, other = gym.make(env_id, **make), gym.make(env_id, **make)
+    for env in (real, other):
+        if change is not None:
+            change(env.unwrapped)
+    obs, _ = real.reset(seed=seed)
+    mine, _ = other.reset(seed=seed)
+    bound, controllers, read, twin_state = CONTINUOUS[env_id]
+    high = float(getattr(real.unwrapped, bound))
+    low = -high if env_id == "Pendulum-v1" else float(real.unwrapped.min_action)
+    rng = np.random.default_rng(seed)
+    table = np.concatenate([action_table(rng, steps, low, high), CONTROL_ROWS])
+    twin = dynamics_for(other.unwrapped)
+    assert twin is not None and twin.action_dims == 1
+    twin = twin.with_actions(table[:, None])
+    limit = real.spec.max_episode_steps
+    mine = np.asarray(mine, dtype=np.float64).copy()
+    counts = {
+        "episodes": 0,
+        "terminated": 0,
+        "truncated": 0,
+        "controlled": 0,
+        "beyond": 0,
+        "speed_limit": 0,
+        "left_wall": 0,
+    }
+    elapsed, control = 0, None
+    for i in range(steps):
+        index = i if control is None else steps + control(obs)
+        action = np.array(table[index : index + 1], dtype=np.float32)
+        counts["beyond"] += not low <= action[0] <= high
+        obs, reward, terminated, truncated, _ = real.step(action)
+        my_reward, outcome = twin.step(twin.state, twin.params, index, mine)
+        elapsed += 1
+        assert np.array_equal(np.asarray(obs, dtype=np.float64), mine)
+        assert (float(reward), bool(terminated), bool(truncated)) == (my_reward, outcome != RUNNING, elapsed >= limit)
+        assert np.array_equal(twin_state(real.unwrapped), twin.state)
+        counts["speed_limit"] += abs(float(obs[-1])) == float(np.float32(real.unwrapped.max_speed))
+        counts["left_wall"] += float(obs[0]) == float(np.float32(getattr(real.unwrapped, "min_position", np.nan)))
+        if terminated or truncated:
+            counts["episodes"] += 1
+            counts["terminated"] += bool(terminated)
+            counts["truncated"] += bool(truncated)
+            obs, _ = real.reset()
+            twin.reset(twin.state, twin.params, other.unwrapped.np_random, mine)
+            assert np.array_equal(np.asarray(obs, dtype=np.float64), mine)
+            assert np.array_equal(twin_state(real.unwrapped), twin.state)
+            elapsed = 0
+            control = None if rng.random() < 0.5 else controllers[int(rng.integers(len(controllers)))]
+            counts["controlled"] += control is not None
+        twin.write_back(twin.state)  # the object as Gymnasium leaves it: values, dtypes, last_u
+        assert read(other.unwrapped) == read(real.unwrapped)
+    return counts
+
+
+@pytest.mark.parametrize(("env_id", "seed"), [("Pendulum-v1", 3), ("MountainCarContinuous-v0", 4)])
+def test_a_continuous_twin_equals_gymnasium_over_100000_steps(env_id, seed):
+    counts = drive_continuous(env_id, 100_000, seed)
+    assert counts["episodes"] >= 100 and counts["truncated"] >= 20 and counts["controlled"] >= 40, counts
+    assert counts["beyond"] >= 5_000, counts
+    if env_id == "Pendulum-v1":
+        assert counts["speed_limit"] >= 1_000, counts
+    else:
+        assert counts["terminated"] >= 50 and counts["left_wall"] >= 20, counts
+
+
+def test_a_continuous_twin_follows_changed_constants():
+    """Constants changed through ``gymnasium.make`` or on the instance, some of them not float32
+    numbers (so the float32 bounds that clip differ from the Python ones), are followed exactly."""
+
+    def pendulum(env):
+        env.max_torque, env.max_speed, env.dt, env.m, env.l = 2.1, 6, 0.04, 1.2, 0.9
+
+    def car(env):
+        env.min_action, env.max_action, env.power, env.max_speed = -0.8, 0.7, 0.002, 0.05
+
+    counts = drive_continuous("Pendulum-v1", 20_000, 5, g=9.81)
+    assert counts["episodes"] == 100 and counts["speed_limit"] >= 100, counts
+    counts = drive_continuous("Pendulum-v1", 20_000, 6, change=pendulum, g=9.81)
+    assert counts["episodes"] == 100 and counts["speed_limit"] >= 100 and counts["beyond"] >= 1_000, counts
+    counts = drive_continuous("MountainCarContinuous-v0", 20_000, 7, change=car, goal_velocity=0.01)
+    assert counts["terminated"] >= 10 and counts["speed_limit"] >= 100 and counts["left_wall"] >= 3, counts
+
+
+def made(env_id: str, **make):
+    env = gym.make(env_id, **make)
+    env.reset(seed=0)
+    return env
+
+
+def test_with_actions_appends_a_table_and_refuses_a_wrong_one():
+    twin = dynamics_for(made("Pendulum-v1").unwrapped)
+    own = twin.params.copy()
+    table = np.array([[0.5], [-3.0], [2.0]])
+    acting = twin.with_actions(table)
+    assert np.array_equal(acting.params, np.concatenate([own, [0.5, -3.0, 2.0]])) and acting.n_params == len(own)
+    assert np.array_equal(twin.params, own) and acting.state is not twin.state
+    assert np.array_equal(acting.with_actions(np.array([[1.0]])).params, np.concatenate([own, [1.0]]))  # replaced
+    for wrong, words in [
+        (np.array([0.5, 1.0]), "shape (k, 1)"),
+        (np.zeros((3, 2)), "got shape (3, 2)"),
+        (np.zeros((0, 1)), "k >= 1"),
+        (np.array([[0.5], [np.nan]]), "rows [1]"),
+        ([["a"]], "array of numbers"),
+    ]:
+        with pytest.raises(ValueError, match=re.escape(words)):
+            twin.with_actions(wrong)
+    discrete = dynamics_for(made("CartPole-v1").unwrapped)
+    with pytest.raises(ValueError, match=r"Discrete action space \(action_dims 0\)"):
+        discrete.with_actions(np.zeros((2, 1)))
+
+
+def test_the_probe_accepts_the_continuous_twins_and_catches_a_wrong_one():
+    pendulum, car = made("Pendulum-v1").unwrapped, made("MountainCarContinuous-v0").unwrapped
+    assert agrees(copy.deepcopy(pendulum), pendulum_twin) and agrees(copy.deepcopy(car), mountain_car_continuous_twin)
+
+    def off(make_twin, index, factor):
+        def wrong(env):
+            dyn = make_twin(env)
+            dyn.params[index] *= factor
+            return dyn
+
+        return wrong
+
+    assert not agrees(copy.deepcopy(pendulum), off(pendulum_twin, P_K_SIN, 1.0 + 1e-15))  # gravity off by a hair
+    # A power off by 1e-9 is the same float32: only forces clipped to a bound (a Python float) meet it
+    # in float64, and the probe's table has actions beyond the bounds.
+    assert np.float32(car.power * (1.0 + 1e-9)) == np.float32(car.power)
+    assert not agrees(copy.deepcopy(car), off(mountain_car_continuous_twin, P_POWER, 1.0 + 1e-9))
+
+
+def test_the_probe_table_holds_float32_actions_within_and_beyond_the_bounds():
+    space = gym.make("Pendulum-v1").action_space
+    table = probe_table(space, 1, np.random.default_rng(0))
+    assert table.shape == (PROBE_ACTIONS, 1) and np.array_equal(table.astype(np.float32), table)
+    assert {2.0, -2.0, 0.0} <= set(table[:, 0].tolist())
+    beyond = np.abs(table[:, 0]) > 2.0
+    assert 0.25 < beyond.mean() < 0.75 and np.abs(table).max() <= 4.0
+
+
+def test_plain_made_continuous_environments_get_their_twins_and_odd_instances_do_not():
+    for env_id, name in [("Pendulum-v1", "Pendulum"), ("MountainCarContinuous-v0", "MountainCarContinuous")]:
+        twin = dynamics_for(made(env_id).unwrapped)
+        assert twin is not None and twin.name == name and twin.action_dims == 1
+        assert dynamics_for(gym.make(env_id).unwrapped) is None  # not reset yet: no state to start from
+    assert dynamics_for(made("Pendulum-v1", g=9.81).unwrapped).params[P_K_SIN] == 3 * 9.81 / 2
+    odd = made("Pendulum-v1").unwrapped
+    odd.g = np.float32(10.0)  # a numpy scalar changes NumPy's promotions: not the twin's arithmetic
+    assert pendulum_twin(odd) is None and dynamics_for(odd) is None
+    crossed = made("MountainCarContinuous-v0").unwrapped
+    crossed.min_action, crossed.max_action = 1.0, -1.0
+    assert mountain_car_continuous_twin(crossed) is None
+    listed = made("MountainCarContinuous-v0").unwrapped
+    listed.state = [-0.5, 0.0]
+    assert mountain_car_continuous_twin(listed) is None

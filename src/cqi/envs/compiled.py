@@ -13,6 +13,14 @@ flat ``float64`` state array, compiled with the signatures below (use the decora
 
 ``obs`` receives the observation the environment returns, as float64 (a float32 environment
 rounds each value to float32 first, ``out[i] = np.float32(v)``).
+
+``action`` is the action itself for a ``Discrete`` action space (``action_dims == 0``). For a
+``Box`` of ``d`` values (``action_dims == d``) the loops act from a table of ``k`` continuous
+actions, and ``action`` is an index into it: action ``a``'s values are
+``params[n + a*d : n + (a+1)*d]``, ``n`` being the number of the dynamics' own parameters (the
+table follows them: :meth:`CompiledDynamics.with_actions`). The environment receives that row as
+an array of its action space's dtype (a float32 space: ``np.array(row, dtype=np.float32)``), so a
+step reads the values rounded to that dtype (``np.float32(params[...])``).
 ``outcome`` is ``RUNNING`` (0), or the episode ended: ``TERMINATED`` (no success reported),
 ``SUCCEEDED`` or ``FAILED`` (for environments that report ``info["is_success"]``). A step limit
 is not the environment's business: ``gymnasium.make``'s ``TimeLimit`` truncates, and the loops
@@ -35,7 +43,7 @@ returns to Python at every episode's end and calls the environment's own ``reset
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -76,7 +84,10 @@ class CompiledDynamics:
     ends, so that the object is left as the generic loop would leave it. ``reset`` may be None
     (see the module docstring): the environment's own ``reset()`` then runs, and
     ``read_state()`` reads the state it drew. ``reports_success``: whether episodes end with a
-    success flag (``info["is_success"]``).
+    success flag (``info["is_success"]``). ``action_dims``: 0 for a ``Discrete`` action space,
+    else the number of values of a ``Box`` action; the step's action is then an index into a
+    table of actions that :meth:`with_actions` appends to ``params``. ``n_params``: how many of
+    ``params`` are the dynamics' own (the rest is that table); left at -1, all of them.
     """
 
     step: Any
@@ -87,12 +98,47 @@ class CompiledDynamics:
     read_state: Callable[[], np.ndarray] | None = None
     reports_success: bool = False
     name: str = ""
+    action_dims: int = 0
+    n_params: int = -1
 
     def __post_init__(self) -> None:
         self.params = np.ascontiguousarray(self.params, dtype=np.float64)
         self.state = np.array(self.state, dtype=np.float64)  # the loop's own copy
         if self.reset is None and self.read_state is None:
             raise ValueError("dynamics without a compiled reset need read_state, to read what the env's reset drew")
+        if self.action_dims < 0:
+            raise ValueError(
+                f"action_dims must be 0 (a Discrete action space) or the size of a Box action, got {self.action_dims}"
+            )
+        if self.n_params < 0:
+            self.n_params = len(self.params)
+
+    def with_actions(self, table: np.ndarray) -> CompiledDynamics:
+        """A copy of these dynamics acting from ``table`` (k rows of ``action_dims`` values, the
+        k continuous actions): its params are the dynamics' own followed by ``table.ravel()``, and
+        its step's action ``a`` is row ``a``. The copy has its own state array (a copy of this
+        one's) and shares the environment these dynamics write back to."""
+        name = self.name or "these dynamics"
+        if self.action_dims == 0:
+            raise ValueError(
+                f"{name} act on a Discrete action space (action_dims 0): the action is the step's own "
+                "argument, there is no action table to give"
+            )
+        try:
+            values = np.asarray(table, dtype=np.float64)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"an action table must be an array of numbers, got {table!r:.80}") from error
+        d = self.action_dims
+        if values.ndim != 2 or values.shape[0] < 1 or values.shape[1] != d:
+            raise ValueError(
+                f"{name} need an action table of shape (k, {d}), k >= 1 (one row of {d} values per action), "
+                f"got shape {values.shape}"
+            )
+        if not np.all(np.isfinite(values)):
+            rows = np.flatnonzero(~np.isfinite(values).all(axis=1))
+            raise ValueError(f"an action table must hold finite numbers; rows {rows[:5].tolist()} do not")
+        own = self.params[: self.n_params]
+        return replace(self, params=np.concatenate([own, values.ravel()]), n_params=self.n_params)
 
 
 # -- twins of environments that cannot carry the method themselves --------------------------
