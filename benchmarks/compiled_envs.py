@@ -7,7 +7,11 @@ bookkeeping) and fused CQI training; then the ratios the compiled-environments i
 targets for. Medians over ``--repeats``, the variants measured alternately. Optionally CQI at a
 larger tree (``--big-tree``), grown first and then timed.
 
-    python benchmarks/compiled_envs.py [--repeats 5] [--markdown]
+For the environments with a ``Box`` action space, which the engine does not run yet
+(``--continuous``): the raw compiled twin step (random actions from a table, in a small compiled
+loop that resets at each episode's end) against Gymnasium's own ``env.step``.
+
+    python benchmarks/compiled_envs.py [--repeats 5] [--markdown] [--continuous]
 """
 
 from __future__ import annotations
@@ -18,8 +22,10 @@ import time
 
 import gymnasium as gym
 import numpy as np
+from numba import njit
 
 import cqi
+from cqi.envs.compiled import RUNNING, dynamics_for
 from cqi.training.fused import fused_random_run
 
 ENVS = {  # id: (CQI settings, fused steps, generic steps)
@@ -52,6 +58,60 @@ def bare(env_id: str, steps: int) -> None:
             env.reset()
 
 
+CONTINUOUS = {"Pendulum-v1": 2_000_000, "MountainCarContinuous-v0": 2_000_000}  # id: twin steps
+TABLE_ROWS = 1_000
+
+
+@njit
+def twin_steps(step, reset, state, params, rng, obs, actions, limit):  # type: ignore[no-untyped-def]
+    """Step the twin with ``actions`` (indices into its table), resetting at each episode's end."""
+    total, elapsed = 0.0, 0
+    for a in actions:
+        reward, outcome = step(state, params, a, obs)
+        total += reward
+        elapsed += 1
+        if outcome != RUNNING or elapsed == limit:
+            reset(state, params, rng, obs)
+            elapsed = 0
+    return total
+
+
+def continuous_rates(env_id: str, twin_n: int, bare_n: int) -> tuple[float, float]:
+    """Seconds per step of the raw twin and of Gymnasium's ``env.step`` (random actions of a
+    table of float32 actions within the bounds; the same table for both)."""
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    space = env.action_space
+    table = rng.uniform(space.low, space.high, (TABLE_ROWS, *space.shape)).astype(space.dtype)
+    twin = dynamics_for(env.unwrapped).with_actions(table.reshape(TABLE_ROWS, -1).astype(np.float64))
+    limit = env.spec.max_episode_steps
+    obs = np.empty(env.observation_space.shape[0])
+    actions = rng.integers(0, TABLE_ROWS, twin_n)
+    t = time.perf_counter()
+    twin_steps(twin.step, twin.reset, twin.state, twin.params, env.unwrapped.np_random, obs, actions, limit)
+    twin_rate = (time.perf_counter() - t) / twin_n
+    rows = list(table)
+    picks = rng.integers(0, TABLE_ROWS, bare_n).tolist()
+    t = time.perf_counter()
+    for i in picks:
+        _, _, terminated, truncated, _ = env.step(rows[i])
+        if terminated or truncated:
+            env.reset()
+    return twin_rate, (time.perf_counter() - t) / bare_n
+
+
+def continuous(repeats: int) -> None:
+    for env_id, twin_n in CONTINUOUS.items():
+        continuous_rates(env_id, 1_000, 1_000)  # compile and warm
+        runs = [continuous_rates(env_id, twin_n, 100_000) for _ in range(repeats)]
+        twin, bare_step = (statistics.median(r[i] for r in runs) for i in range(2))
+        print(
+            f"{env_id}: raw twin step {twin * 1e9:.1f} ns, Gymnasium env.step {bare_step * 1e6:.2f} us "
+            f"({bare_step / twin:.0f}x); medians of {repeats}"
+        )
+
+
 def learner(env_id: str, settings: dict, seed: int) -> tuple[cqi.CQI, gym.Env]:
     env = gym.make(env_id)
     return cqi.CQI(env.observation_space, env.action_space, seed=seed, **settings), env
@@ -82,7 +142,11 @@ def main() -> None:
     parser.add_argument("--envs", nargs="*", default=list(ENVS))
     parser.add_argument("--big-tree", type=int, default=0, help="also time CQI at a tree of about this many nodes")
     parser.add_argument("--markdown", action="store_true", help="print the table as Markdown")
+    parser.add_argument("--continuous", action="store_true", help="time the raw twins of the Box-action envs only")
     args = parser.parse_args()
+    if args.continuous:
+        continuous(args.repeats)
+        return
     rows = []
     for env_id in args.envs:
         settings, fused_steps, generic_steps = ENVS[env_id]

@@ -320,3 +320,37 @@ def test_plain_made_continuous_environments_get_their_twins_and_odd_instances_do
     listed = made("MountainCarContinuous-v0").unwrapped
     listed.state = [-0.5, 0.0]
     assert mountain_car_continuous_twin(listed) is None
+    for wide in (made("Pendulum-v1").unwrapped, made("MountainCarContinuous-v0").unwrapped):
+        wide.action_space = gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float64)  # float64 actions: not float32 sums
+        assert dynamics_for(wide) is None
+    assert probe_table(gym.spaces.Discrete(3), 1, np.random.default_rng(0)) is None
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_the_car_landing_exactly_on_the_goal_ends_as_gymnasium_says(dtype):
+    """From this state (found by search) the car lands exactly on float32(0.45), just below the
+    goal 0.45: a float32 state compares it with the goal in float32 (the episode ends, +100), a
+    float64 state in float64. Random driving almost never meets such a case."""
+    real, other = made("MountainCarContinuous-v0").unwrapped, made("MountainCarContinuous-v0").unwrapped
+    real.state = np.array([0.4207591116428375, np.float32(0.03)], dtype=dtype)
+    other.state = real.state.copy()
+    twin = dynamics_for(other).with_actions(np.zeros((1, 1)))
+    obs, reward, terminated, _, _ = real.step(np.zeros(1, dtype=np.float32))
+    mine = np.empty(2)
+    my_reward, outcome = twin.step(twin.state, twin.params, 0, mine)
+    assert (float(reward), bool(terminated)) == (my_reward, outcome != RUNNING)
+    assert np.array_equal(np.asarray(obs, dtype=np.float64), mine) and obs[0] == np.float32(0.45)
+    assert bool(terminated) == (dtype == np.float32)
+
+
+def test_a_continuous_twin_refuses_an_index_beyond_its_table():
+    for env_id in CONTINUOUS:
+        twin = dynamics_for(made(env_id).unwrapped)
+        obs = np.empty(3)
+        for dynamics, index in [
+            (twin, 0),
+            (twin.with_actions(np.ones((2, 1))), 2),
+            (twin.with_actions(np.ones((2, 1))), -1),
+        ]:
+            with pytest.raises(IndexError, match="not an index of the action table"):
+                dynamics.step(dynamics.state, dynamics.params, index, obs)

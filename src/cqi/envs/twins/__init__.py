@@ -22,6 +22,7 @@ from gymnasium.envs.classic_control.cartpole import CartPoleEnv
 from gymnasium.envs.classic_control.continuous_mountain_car import Continuous_MountainCarEnv
 from gymnasium.envs.classic_control.mountain_car import MountainCarEnv
 from gymnasium.envs.classic_control.pendulum import PendulumEnv
+from gymnasium.spaces import Box
 
 from cqi.envs.compiled import RUNNING, CompiledDynamics, register_twin
 from cqi.envs.twins.acrobot import acrobot_twin
@@ -54,6 +55,8 @@ def agrees(env: Any, make_twin: Callable[[Any], CompiledDynamics | None], steps:
         env_actions: list[Any] = actions.tolist()
     else:
         table = probe_table(real.action_space, twin.action_dims, rng)
+        if table is None:
+            return False
         twin = twin.with_actions(table)
         actions = rng.integers(0, len(table), steps)
         space = real.action_space
@@ -80,14 +83,15 @@ def agrees(env: Any, make_twin: Callable[[Any], CompiledDynamics | None], steps:
     return True
 
 
-def probe_table(space: Any, dims: int, rng: np.random.Generator, rows: int = PROBE_ACTIONS) -> np.ndarray:
+def probe_table(space: Any, dims: int, rng: np.random.Generator, rows: int = PROBE_ACTIONS) -> np.ndarray | None:
     """A table of ``rows`` random actions of a ``Box`` space (``dims`` values each), exactly
     representable in its dtype: uniform over the bounds widened by half their width on each
-    side (so about half the values lie beyond them), plus the bounds themselves and 0."""
+    side (so about half the values lie beyond them), plus the bounds themselves and 0. None when
+    ``space`` is not a ``Box`` of ``dims`` values."""
+    if not isinstance(space, Box) or int(np.prod(space.shape)) != dims:
+        return None
     low = np.broadcast_to(np.asarray(space.low, dtype=np.float64), space.shape).reshape(-1)
     high = np.broadcast_to(np.asarray(space.high, dtype=np.float64), space.shape).reshape(-1)
-    if low.size != dims:
-        raise ValueError(f"the twin acts on {dims} values but the action space {space} has {low.size}")
     low, high = np.where(np.isfinite(low), low, -1.0), np.where(np.isfinite(high), high, 1.0)
     width = high - low
     table = rng.uniform(low - width / 2, high + width / 2, size=(rows, dims))

@@ -1,5 +1,5 @@
-"""A compiled twin of Gymnasium's ``Continuous_MountainCarEnv``, bit for bit (``check_twin``
-verifies it).
+"""A compiled twin of Gymnasium's ``Continuous_MountainCarEnv``, bit for bit (the probe of
+:mod:`cqi.envs.twins` verifies it).
 
 Its action is a Box of one float32 force, taken from the action table (``with_actions``).
 ``Continuous_MountainCarEnv.step`` mixes Python floats with numpy scalars, and NumPy 2 (NEP 50)
@@ -26,6 +26,7 @@ from gymnasium.envs.classic_control.continuous_mountain_car import Continuous_Mo
 from numba.extending import register_jitable
 
 from cqi.envs.compiled import RUNNING, TERMINATED, CompiledDynamics, reset_function, step_function
+from cqi.envs.twins.checks import one_float32, plain
 
 (P_MIN_POSITION, P_MAX_POSITION, P_MAX_SPEED, P_GOAL_POSITION, P_GOAL_VELOCITY, P_POWER, P_MIN_ACTION,
  P_MAX_ACTION, P_TWO, P_ACTIONS) = range(10)  # fmt: skip
@@ -56,6 +57,8 @@ def mountain_car_continuous_reset(state, params, rng, obs):
 def mountain_car_continuous_step(state, params, action, obs):
     f32 = state[S_FLOAT32] != 0.0
     position, velocity = state[0], state[1]
+    if action < 0 or P_ACTIONS + action >= len(params):
+        raise IndexError("the action is not an index of the action table (see CompiledDynamics.with_actions)")
     a = np.float32(params[P_ACTIONS + action])
     # force = min(max(action[0], min_action), max_action)
     min_action, max_action = params[P_MIN_ACTION], params[P_MAX_ACTION]
@@ -123,8 +126,8 @@ def mountain_car_continuous_twin(env: Continuous_MountainCarEnv) -> CompiledDyna
         return None
     settings = (env.min_position, env.max_position, env.max_speed, env.goal_position, env.goal_velocity,
                 env.power, env.min_action, env.max_action)  # fmt: skip
-    if any(type(v) not in (int, float) for v in settings) or env.min_action > env.max_action:
-        return None  # numpy scalars would change NumPy's promotions; crossed bounds swap min and max
+    if not plain(*settings) or not one_float32(env.action_space) or env.min_action > env.max_action:
+        return None  # crossed bounds would make Python's min and max pick differently
     params = np.array([*settings, 2.0], dtype=np.float64)
 
     def write_back(state: np.ndarray) -> None:

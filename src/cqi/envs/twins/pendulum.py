@@ -1,4 +1,5 @@
-"""A compiled twin of Gymnasium's ``PendulumEnv``, bit for bit (``check_twin`` verifies it).
+"""A compiled twin of Gymnasium's ``PendulumEnv``, bit for bit (the probe of :mod:`cqi.envs.twins`
+verifies it).
 
 Its action is a Box of one float32 torque, taken from the action table (``with_actions``). The
 precision of each operation is NumPy 2's, as ``PendulumEnv.step`` computes it: the state is
@@ -6,7 +7,7 @@ float64 and the torque ``u`` float32 (``np.clip`` of a float32 array casts the P
 float32), so ``0.001 * u**2`` and ``3.0 / (m * l**2) * u`` are float32 (a Python float meeting a
 float32 is cast to float32, NEP 50) and join the float64 sums exactly. NumPy squares with the C
 library's ``pow`` (float64) and ``powf`` (float32), not ``x * x`` (they differ in the last bit
-for about 1 value in 1,000, measured), so the twin raises to a power it reads at run time
+for about 1 value in 1,200 and 1 in 1,500, measured), so the twin raises to a power it reads at run time
 (``params[P_TWO]``), which stays ``pow``. Constant sub-expressions of the instance's settings are
 computed by Python, as Gymnasium computes them. The state carries ``last_u`` (what the renderer
 reads) so that the object is left as a step leaves it.
@@ -21,6 +22,7 @@ from gymnasium.envs.classic_control.pendulum import DEFAULT_X, DEFAULT_Y, Pendul
 from numba.extending import register_jitable
 
 from cqi.envs.compiled import RUNNING, CompiledDynamics, reset_function, step_function
+from cqi.envs.twins.checks import one_float32, plain
 
 P_K_SIN, P_K_TORQUE, P_DT, P_MAX_SPEED, P_MAX_TORQUE, P_TWO, P_ACTIONS = range(7)
 # state: theta, theta_dot, last_u, whether last_u is set (it is None after a reset)
@@ -48,6 +50,8 @@ def pendulum_reset(state, params, rng, obs):
 def pendulum_step(state, params, action, obs):
     th, thdot = state[0], state[1]
     max_torque = np.float32(params[P_MAX_TORQUE])
+    if action < 0 or P_ACTIONS + action >= len(params):
+        raise IndexError("the action is not an index of the action table (see CompiledDynamics.with_actions)")
     u = min(max(np.float32(params[P_ACTIONS + action]), -max_torque), max_torque)
     two = params[P_TWO]
     normalized = ((th + np.pi) % (2 * np.pi)) - np.pi
@@ -64,12 +68,6 @@ def pendulum_step(state, params, action, obs):
     return -costs, float(RUNNING)
 
 
-def _plain(*values: object) -> bool:
-    """Whether every value is a Python int or float (the types whose arithmetic the twin follows;
-    a numpy scalar would change NumPy's promotions)."""
-    return all(type(v) in (int, float) for v in values)
-
-
 def read_pendulum(env: PendulumEnv) -> np.ndarray:
     """The twin's state of ``env``: theta, theta_dot, last_u (0 when None) and whether it is set."""
     last_u = getattr(env, "last_u", None)
@@ -82,7 +80,7 @@ def pendulum_twin(env: PendulumEnv) -> CompiledDynamics | None:
     settings = (env.g, env.m, env.l, env.dt, env.max_speed, env.max_torque)
     if not isinstance(state, np.ndarray) or state.dtype != np.float64 or state.shape != (2,):
         return None
-    if not _plain(*settings) or env.m * env.l**2 == 0 or env.l == 0:
+    if not plain(*settings) or not one_float32(env.action_space) or env.m * env.l**2 == 0 or env.l == 0:
         return None
     g, m, l, dt = env.g, env.m, env.l, env.dt
     params = np.array(
