@@ -14,6 +14,11 @@ flat ``float64`` state array, compiled with the signatures below (use the decora
 ``obs`` receives the observation the environment returns, as float64 (a float32 environment
 rounds each value to float32 first, ``out[i] = np.float32(v)``).
 
+``outcome`` is ``RUNNING`` (0), or the episode ended: ``TERMINATED`` (no success reported),
+``SUCCEEDED`` or ``FAILED`` (for environments that report ``info["is_success"]``). A step limit
+is not the environment's business: ``gymnasium.make``'s ``TimeLimit`` truncates, and the loops
+read it from there.
+
 ``action`` is the action itself for a ``Discrete`` action space (``action_dims == 0``). For a
 ``Box`` of ``d`` values (``action_dims == d``) the loops act from a table of ``k`` continuous
 actions, and ``action`` is an index into it: action ``a``'s values are
@@ -21,16 +26,12 @@ actions, and ``action`` is an index into it: action ``a``'s values are
 table follows them: :meth:`CompiledDynamics.with_actions`). The environment receives that row as
 an array of its action space's dtype (a float32 space: ``np.array(row, dtype=np.float32)``), so a
 step reads the values rounded to that dtype (``np.float32(params[...])``).
-``outcome`` is ``RUNNING`` (0), or the episode ended: ``TERMINATED`` (no success reported),
-``SUCCEEDED`` or ``FAILED`` (for environments that report ``info["is_success"]``). A step limit
-is not the environment's business: ``gymnasium.make``'s ``TimeLimit`` truncates, and the loops
-read it from there.
 
 The environment returns a :class:`CompiledDynamics` from a method ``compiled_dynamics()``
 (``cqi.envs.RobotNavEnv`` is the example in the package; ``tests/test_user_env.py`` has a small
 one to copy). Gymnasium's own classic-control classes cannot carry such a method; their twins
 are registered here by class (:func:`register_twin`) and checked against the real environment
-before first use (:func:`twin_agrees`). ``learn`` and ``evaluate`` find the dynamics through
+before first use (:func:`cqi.envs.twins.agrees`). ``learn`` and ``evaluate`` find the dynamics through
 the wrappers ``gymnasium.make`` adds (``TimeLimit``, ``OrderEnforcing``, ``PassiveEnvChecker``)
 when the environment does not render, and otherwise run the generic loop, with the same results
 bit for bit.
@@ -118,7 +119,7 @@ class CompiledDynamics:
         k continuous actions): its params are the dynamics' own followed by ``table.ravel()``, and
         its step's action ``a`` is row ``a``. The copy has its own state array (a copy of this
         one's) and shares the environment these dynamics write back to."""
-        name = self.name or "these dynamics"
+        name = f"the {self.name} dynamics" if self.name else "these dynamics"
         if self.action_dims == 0:
             raise ValueError(
                 f"{name} act on a Discrete action space (action_dims 0): the action is the step's own "

@@ -3,8 +3,8 @@
 
 Its action is a Box of one float32 force, taken from the action table (``with_actions``).
 ``Continuous_MountainCarEnv.step`` mixes Python floats with numpy scalars, and NumPy 2 (NEP 50)
-computes each operation in the numpy operand's precision, casting the Python float to it; a
-Python float that replaces a value (a bound that clipped it) is computed with in float64. Which
+computes each operation in the numpy operand's precision, casting the Python float to it; where
+a Python float has replaced a value (a bound that clipped it), the operation is float64. Which
 one a value is changes the results, so the twin follows each value's type:
 
 - the state is float32 after a step (``np.array(..., dtype=np.float32)``) but float64 after a

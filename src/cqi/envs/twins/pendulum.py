@@ -7,8 +7,8 @@ float64 and the torque ``u`` float32 (``np.clip`` of a float32 array casts the P
 float32), so ``0.001 * u**2`` and ``3.0 / (m * l**2) * u`` are float32 (a Python float meeting a
 float32 is cast to float32, NEP 50) and join the float64 sums exactly. NumPy squares with the C
 library's ``pow`` (float64) and ``powf`` (float32), not ``x * x`` (they differ in the last bit
-for about 1 value in 1,200 and 1 in 1,500, measured), so the twin raises to a power it reads at run time
-(``params[P_TWO]``), which stays ``pow``. Constant sub-expressions of the instance's settings are
+for about 1 value in 1,200 and 1 in 1,500, measured), so the twin raises to a power it reads at
+run time (``params[P_TWO]``), which stays ``pow``. Constant sub-expressions of the instance's settings are
 computed by Python, as Gymnasium computes them. The state carries ``last_u`` (what the renderer
 reads) so that the object is left as a step leaves it.
 """
@@ -83,9 +83,7 @@ def pendulum_twin(env: PendulumEnv) -> CompiledDynamics | None:
     if not plain(*settings) or not one_float32(env.action_space) or env.m * env.l**2 == 0 or env.l == 0:
         return None
     g, m, l, dt = env.g, env.m, env.l, env.dt
-    params = np.array(
-        [3 * g / (2 * l), 3.0 / (m * l**2), dt, env.max_speed, env.max_torque, 2.0], dtype=np.float64
-    )  # fmt: skip
+    params = np.array([3 * g / (2 * l), 3.0 / (m * l**2), dt, env.max_speed, env.max_torque, 2.0], dtype=np.float64)
 
     def write_back(state: np.ndarray) -> None:
         env.state = np.array(state[:2], dtype=np.float64)
