@@ -31,8 +31,11 @@ from cqi.core.seeding import DISTILL_ROLLOUT, DISTILL_VALIDATE, env_seed, resolv
 from cqi.learners.base import env_names
 from cqi.policy.tree_policy import TreePolicy, default_names, leaves_of
 from cqi.tailor.fit import fit_tree
+from cqi.tailor.refine import refine
 from cqi.tailor.teachers import Teacher, as_teacher
 from cqi.training.evaluation import evaluate
+from cqi.training.fused import fused_chain
+from cqi.training.judge import JUDGE_CAP, time_limit_of
 from cqi.training.loop import check_env, env_record
 from cqi.version import __version__
 
@@ -97,6 +100,7 @@ def student_policy(
 
 
 WEIGHTS = ("auto", "uniform", "viper", "q_gap")
+POLISH_MOVES = ("prune", "actions", "tests", "thresholds")
 
 
 def distill(
@@ -110,6 +114,7 @@ def distill(
     weights: str = "auto",
     validation_steps: int = 20_000,
     validation_epsilon: float = 0.0,
+    polish: int | str = "auto",
     seed: int | None = None,
 ) -> Distillation:
     """A tree of at most ``max_leaves`` leaves (``2 * max_leaves - 1`` nodes, fewer after the
@@ -122,7 +127,15 @@ def distill(
     labelled by the teacher, and refits on all. Every round's student is evaluated for
     ``validation_steps`` steps at ``validation_epsilon`` (default greedy; the same seed for all,
     not the rollouts'); the best return wins, ties to the smaller tree. ``weights``: see the
-    module docstring (``"auto"``: VIPER's when the teacher has Q values, else uniform). ``seed``
+    module docstring (``"auto"``: VIPER's when the teacher has Q values, else uniform).
+
+    ``polish``: then judge up to this many variants of the chosen student by their return (its
+    leaves' actions, its tests and thresholds, collapsed branches; never more nodes), each change
+    kept only when separate episodes agree (:func:`cqi.tailor.refine.refine`), and keep the
+    polished student if it does at least as well on the validation steps: imitation alone puts
+    thresholds where the teacher's decisions change, not where the return is best. ``"auto"``:
+    2,000 on an environment with compiled dynamics (a fraction of a second), 0 on others (where
+    each variant costs whole episodes in Python: give a number to polish there too). ``seed``
     gives every draw (:mod:`cqi.core.seeding`).
     """
     check_int("max_leaves", max_leaves, 1)
@@ -131,6 +144,8 @@ def distill(
     check_real("exploration", exploration, 0.0, 1.0)
     check_int("validation_steps", validation_steps, 1)
     check_real("validation_epsilon", validation_epsilon, 0.0, 1.0)
+    if polish != "auto":
+        check_int("polish", polish, 0)
     if weights not in WEIGHTS:
         raise ValueError(f"weights must be one of {', '.join(map(repr, WEIGHTS))}, got {weights!r}")
     guide = as_teacher(teacher, env)
@@ -167,11 +182,26 @@ def distill(
             more = rollout_states(student, env, max(1, states // 2), exploration, rng)
             X, y = np.concatenate([X, more]), np.concatenate([y, guide.actions(more)])
     assert best is not None
-    _, student, chosen, agreement = best
+    (reward, _), student, chosen, agreement = best
+    budget = (2_000 if fused_chain(env) is not None else 0) if polish == "auto" else polish
+    polished = None
+    if budget:
+        polished = refine(
+            student, env, max_nodes=student.n_nodes, max_trees=budget, moves=POLISH_MOVES, seed=seed,
+            search_episodes=50, validation_episodes=50, epsilon=validation_epsilon,
+            max_steps=None if time_limit_of(env) else JUDGE_CAP,
+        )  # fmt: skip
+        polished_reward = evaluate(polished.policy, env, **validation).mean_episode_reward
+        if polished_reward >= reward:
+            student, reward = polished.policy, polished_reward
+            agreement = float(np.mean(student.predict(X)[0] == y))
+        log.append(dict(round="polish", states=len(X), agreement=agreement, reward=polished_reward,
+                        nodes=polished.policy.n_nodes, trees_judged=polished.trees_judged))  # fmt: skip
     record = dict(
         edit="distill", teacher=guide.name, teacher_nodes=teacher.n_nodes if isinstance(teacher, TreePolicy) else None,
         max_leaves=max_leaves, nodes_after=student.n_nodes, chosen_round=chosen, agreement=agreement,
-        teacher_reward=teacher_reward, student_reward=best[0][0], weights=weights, seed=seed,
+        teacher_reward=teacher_reward, student_reward=reward, weights=weights, polished=polished is not None
+        and student is polished.policy, seed=seed,
     )  # fmt: skip
     if isinstance(teacher, TreePolicy):
         metadata = copy.deepcopy(teacher.metadata)
@@ -186,7 +216,7 @@ def distill(
         action=student.action, visits=student.visits, feature_names=student.feature_names,
         action_names=student.action_names, metadata=metadata,
     )  # fmt: skip
-    return Distillation(student, teacher_reward, best[0][0], agreement, chosen, log)
+    return Distillation(student, teacher_reward, reward, agreement, chosen, log)
 
 
 def state_weights(teacher: Teacher, X: np.ndarray, weights: str) -> np.ndarray:

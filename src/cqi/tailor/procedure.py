@@ -282,7 +282,7 @@ class Run:
         """Refit the chosen tree (see :class:`Procedure`)."""
         p = self.procedure
         d = distill(
-            outcome.policy, self.make(self.judged), max_leaves=p.distill_leaves, weights="uniform",
+            outcome.policy, self.make(self.judged), max_leaves=p.distill_leaves, weights="uniform", polish=0,
             validation_steps=p.select_steps, validation_epsilon=p.select_epsilon, seed=self.seed,
         )  # fmt: skip
         outcome.distillation = d

@@ -15,7 +15,8 @@ nothing (or the budget ends):
 4. **thresholds together** by CMA-ES (the ``cma`` package), each scaled by the spread of the
    states at its branch;
 5. **splits** within ``max_nodes``: a leaf split by the test and pair of actions that give the
-   most return;
+   most return, or grown two levels at once (a conjunction of two tests, which no single split
+   finds when neither split alone pays);
 6. **re-growing**: a subtree collapsed and grown again, split by split, by return (building that
    is not additive: the paper's future work).
 
@@ -52,6 +53,8 @@ from cqi.training.loop import check_env
 
 MOVES = ("prune", "actions", "tests", "thresholds", "split", "regrow")
 QUANTILES = 12  # thresholds tried per feature at a node, at quantiles of the states there
+MAX_CANDIDATES = 4_000  # the most two-level growths one split judges, drawn at random
+RACE_EPISODES = 40  # from this many search episodes on, candidates are raced (see Search.search_returns)
 
 
 @dataclass(frozen=True)
@@ -148,7 +151,8 @@ class Search:
         self.moves: list[Move] = []
         self.shape: Shape = Leaf(0, (0.0,) * n_actions)
         self.s = self.v = -math.inf
-        self._states: np.ndarray | None = None
+        self._states: tuple[Shape, np.ndarray] | None = None
+        self._first: tuple[Shape, float, float] | None = None
 
     # -- judging ------------------------------------------------------------------------------
     def spend(self, n: int) -> None:
@@ -159,12 +163,24 @@ class Search:
             self.progress(n)
 
     def search_returns(self, candidates: list[Shape]) -> np.ndarray:
+        """Each candidate's mean search return, raced: a candidate clearly worse than the current tree
+        on the first quarter of the search episodes (by more than two standard errors of the
+        current tree's returns there) is not run on the rest, and scores its quarter's mean minus
+        1e12 (below every full score, ordered among the dropped)."""
         out = np.empty(len(candidates))
+        n = self.search.n_episodes
+        first = n // 4 if n >= RACE_EPISODES else n
         batch = 256
         for i in range(0, len(candidates), batch):
-            part = candidates[i : i + batch]
-            self.spend(len(part))
-            out[i : i + len(part)] = self.search.means([shapes.flat(c) for c in part])
+            flats = [shapes.flat(c) for c in candidates[i : i + batch]]
+            self.spend(len(flats))
+            scores = self.search.means(flats, first)
+            if first < n:
+                ahead = np.flatnonzero(scores >= self.s_first - self.slack)
+                scores -= 1e12
+                if len(ahead):
+                    scores[ahead] = self.search.means([flats[k] for k in ahead])
+            out[i : i + len(flats)] = scores
         return out
 
     def start(self, shape: Shape) -> None:
@@ -173,11 +189,30 @@ class Search:
         self.v = float(self.validation.means([shapes.flat(shape)])[0])
         self._states = None
 
+    @property
+    def s_first(self) -> float:
+        """The current tree's mean return on the first quarter of the search episodes (racing)."""
+        return self._race()[0]
+
+    @property
+    def slack(self) -> float:
+        """How much worse than the current tree a raced candidate may do on the first quarter."""
+        return self._race()[1]
+
+    def _race(self) -> tuple[float, float]:
+        if self._first is None or self._first[0] != self.shape:
+            n = self.search.n_episodes
+            first = n // 4 if n >= RACE_EPISODES else n
+            returns = self.search.judge([shapes.flat(self.shape)], first).returns[0]
+            slack = 2.0 * float(np.std(returns)) / math.sqrt(first)
+            self._first = (self.shape, float(returns.mean()), slack)
+        return self._first[1], self._first[2]
+
     def states(self) -> np.ndarray:
         """The states the current tree meets on the search episodes."""
-        if self._states is None:
-            self._states = self.search.states(shapes.flat(self.shape))
-        return self._states
+        if self._states is None or self._states[0] != self.shape:
+            self._states = (self.shape, self.search.states(shapes.flat(self.shape)))
+        return self._states[1]
 
     # -- accepting ----------------------------------------------------------------------------
     def offer(self, kind: str, candidates: list[tuple[Shape, str]], scores: np.ndarray | None = None) -> bool:
@@ -236,12 +271,12 @@ class Search:
         ]
         return self.offer("actions", candidates)
 
-    def thresholds_at(self, rows: np.ndarray, f: int) -> np.ndarray:
+    def thresholds_at(self, rows: np.ndarray, f: int, quantiles: int = QUANTILES) -> np.ndarray:
         """Thresholds to try on feature ``f`` at a node that the states ``rows`` reach."""
         values = self.states()[rows, f]
         if len(values) < 2:
             return np.zeros(0)
-        cuts = np.unique(np.quantile(values, np.arange(1, QUANTILES + 1) / (QUANTILES + 1)))
+        cuts = np.unique(np.quantile(values, np.arange(1, quantiles + 1) / (quantiles + 1)))
         return cuts[np.isfinite(cuts)]
 
     def tests(self) -> bool:
@@ -262,28 +297,46 @@ class Search:
         return self.offer("tests", candidates)
 
     def split(self) -> bool:
-        """A leaf split into two, by the test and the pair of actions with the most return."""
-        if shapes.size(self.shape) + 2 > self.max_nodes:
-            return False
-        return self.offer("split", self.splits_of(self.shape, ()))
+        """A leaf split by the test and actions with the most return, or grown two levels at once."""
+        return self.offer("split", self.growths(()))
 
-    def splits_of(self, root: Shape, at: Path) -> list[tuple[Shape, str]]:
-        """Every split of every leaf under ``at`` (the whole tree for ``()``)."""
+    def growths(self, at: Path) -> list[tuple[Shape, str]]:
+        """The current tree with one of its leaves under ``at`` split in two, or grown two levels
+        at once (a test whose one side keeps the leaf's action and whose other side is split
+        again: a conjunction that one split at a time cannot find when neither split alone pays;
+        at most :data:`MAX_CANDIDATES` of those, drawn at random), within ``max_nodes``."""
+        n = shapes.size(self.shape)
         f = shapes.flat(self.shape)
         rows = shapes.reaching(f, self.states())
-        candidates = []
+        singles, doubles = [], []
         for i, p in enumerate(f.paths):
             if f.feature[i] >= 0 or p[: len(at)] != at:
                 continue
             leaf = shapes.at(self.shape, p)
             assert isinstance(leaf, Leaf)
-            for feature in range(self.states().shape[1]):
-                for t in self.thresholds_at(rows[i], feature):
-                    for a, b in self.action_pairs(leaf.action):
-                        new = Branch(feature, float(t), Leaf(a, leaf.q), Leaf(b, leaf.q))
-                        where = f"leaf {fmt(p)} split on x{feature} < {t:.4g} ({a} | {b})"
-                        candidates.append((shapes.replaced(self.shape, p, new), where))
-        return candidates
+            pairs = self.action_pairs(leaf.action)
+            features = range(self.states().shape[1])
+            if n + 2 <= self.max_nodes:
+                for g in features:
+                    for t in self.thresholds_at(rows[i], g):
+                        for a, b in pairs:
+                            new = Branch(g, float(t), Leaf(a, leaf.q), Leaf(b, leaf.q))
+                            where = f"leaf {fmt(p)} split on x{g} < {t:.4g} ({a} | {b})"
+                            singles.append((shapes.replaced(self.shape, p, new), where))
+            if n + 4 <= self.max_nodes:
+                cuts = [(g, t) for g in features for t in self.thresholds_at(rows[i], g, 6)]
+                for g1, t1 in cuts:
+                    for g2, t2 in cuts:
+                        for a, b in pairs:
+                            inner = Branch(g2, float(t2), Leaf(a, leaf.q), Leaf(b, leaf.q))
+                            for kids in ((inner, leaf), (leaf, inner)):
+                                new = Branch(g1, float(t1), *kids)
+                                where = f"leaf {fmt(p)} grown: x{g1} < {t1:.4g}, then x{g2} < {t2:.4g} ({a} | {b})"
+                                doubles.append((shapes.replaced(self.shape, p, new), where))
+        if len(doubles) > MAX_CANDIDATES:
+            keep = np.sort(self.rng.choice(len(doubles), MAX_CANDIDATES, replace=False))
+            doubles = [doubles[k] for k in keep]
+        return singles + doubles
 
     def action_pairs(self, action: int) -> list[tuple[int, int]]:
         """The actions two new leaves may take: every different pair (for many actions, those that
@@ -294,31 +347,31 @@ class Search:
         return [(action, b) for b in range(n) if b != action] + [(a, action) for a in range(n) if a != action]
 
     def regrow(self) -> bool:
-        """A subtree collapsed, then grown again split by split (up to its size), by return."""
-        before = self.shape
-        for p, s in list(shapes.walk(before)):
-            if not isinstance(s, Branch) or shapes.at(self.shape, p) != s:
+        """A subtree collapsed into its best leaf, then grown again (as ``split`` grows, up to its
+        size) by return; offered whole."""
+        given = self.shape
+        for p, s in list(shapes.walk(given)):
+            if not isinstance(s, Branch):
                 continue
             budget = shapes.size(s)
-            best_action = max(
-                range(self.n_actions),
-                key=lambda a: (self.score(shapes.replaced(self.shape, p, self.leaf_for(s, a))), -a),
-            )
-            grown: Shape = shapes.replaced(self.shape, p, self.leaf_for(s, best_action))
-            current, current_score = grown, self.score(grown)
-            while shapes.size(shapes.at(current, p)) + 2 <= budget and shapes.size(current) + 2 <= self.max_nodes:
-                saved = self.shape
-                self.shape, self._states = current, None
-                options = self.splits_of(current, p)
-                self.shape, self._states = saved, None
-                if not options:
-                    break
-                scores = self.search_returns([c for c, _ in options])
-                k = int(np.argmax(scores))
-                if scores[k] <= current_score:
-                    break
-                current, current_score = options[k][0], float(scores[k])
-            if current != s and self.offer("regrow", [(current, f"subtree at {fmt(p)} regrown")]):
+            collapsed = [shapes.replaced(given, p, self.leaf_for(s, a)) for a in range(self.n_actions)]
+            scores = self.search_returns(collapsed)
+            try:
+                self.shape = collapsed[int(np.argmax(scores))]
+                current = float(scores.max())
+                while True:
+                    options = [o for o in self.growths(p) if shapes.size(shapes.at(o[0], p)) <= budget]
+                    if not options:
+                        break
+                    scores = self.search_returns([c for c, _ in options])
+                    k = int(np.argmax(scores))
+                    if scores[k] <= current:
+                        break
+                    self.shape, current = options[k][0], float(scores[k])
+                regrown = self.shape
+            finally:
+                self.shape = given
+            if regrown != given and self.offer("regrow", [(regrown, f"subtree at {fmt(p)} regrown")]):
                 return True
         return False
 
@@ -326,7 +379,9 @@ class Search:
         return float(self.search_returns([shape])[0])
 
     def thresholds(self, generations: int = 40) -> bool:
-        """Every threshold at once by CMA-ES, each in units of the spread of its branch's states."""
+        """Every threshold at once by CMA-ES, each in units of the spread of its branch's states:
+        a run from a step of half a spread, then, if no candidate it found is kept, one from a
+        step of two spreads (farther basins). The best few candidates of a run are offered."""
         import cma
 
         f = shapes.flat(self.shape)
@@ -342,25 +397,28 @@ class Search:
         def candidate(z: np.ndarray) -> Shape:
             return shapes.with_thresholds(self.shape, {p: float(x0[k] + scale[k] * z[k]) for k, p in enumerate(paths)})
 
+        if len(branch) == 1:
+            return self.line_search(candidate)
         popsize = max(8, 4 + int(3 * math.log(len(branch))))
         options = {
             "popsize": popsize, "seed": np.nan, "verbose": -9, "maxiter": generations, "tolflatfitness": 5,
             "randn": lambda *shape: self.rng.standard_normal(shape), "tolfun": 0.0, "tolx": 1e-6,
         }  # fmt: skip
-        if len(branch) == 1:
-            return self.line_search(candidate)
-        es = cma.CMAEvolutionStrategy(np.zeros(len(branch)), 0.5, options)
-        best_z, best_s = np.zeros(len(branch)), self.s
-        while not es.stop():
-            zs = es.ask()
-            scores = self.search_returns([candidate(np.asarray(z)) for z in zs])
-            es.tell(zs, (-scores).tolist())
-            k = int(np.argmax(scores))
-            if scores[k] > best_s:
-                best_z, best_s = np.asarray(zs[k]), float(scores[k])
-        if best_s <= self.s:
-            return False
-        return self.offer("thresholds", [(candidate(best_z), "thresholds by CMA-ES")], np.array([best_s]))
+        for sigma in (0.5, 2.0):
+            es = cma.CMAEvolutionStrategy(np.zeros(len(branch)), sigma, options)
+            found: dict[bytes, tuple[float, np.ndarray]] = {}
+            while not es.stop():
+                zs = [np.asarray(z) for z in es.ask()]
+                scores = self.search_returns([candidate(z) for z in zs])
+                es.tell(zs, (-scores).tolist())
+                for z, score in zip(zs, scores.tolist(), strict=True):
+                    if score > self.s:
+                        found.setdefault(z.tobytes(), (score, z))
+            best = sorted(found.values(), key=lambda t: -t[0])[:4]
+            offered = [(candidate(z), f"thresholds by CMA-ES (step {sigma:g})") for _, z in best]
+            if best and self.offer("thresholds", offered, np.array([score for score, _ in best])):
+                return True
+        return False
 
     def line_search(self, candidate: Callable[[np.ndarray], Shape]) -> bool:
         """One threshold: a grid over +-3 spreads (CMA-ES needs two dimensions or more)."""

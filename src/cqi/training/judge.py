@@ -150,10 +150,12 @@ class Judge:
     def n_episodes(self) -> int:
         return len(self.seeds)
 
-    def judge(self, trees: Sequence[TreePolicy | Any]) -> Verdict:
-        """Every tree on every episode. A tree is a ``TreePolicy`` (its spaces checked against
-        the environment's) or anything with its parallel arrays (``feature``, ``threshold``,
-        ``children_left``, ``children_right``, ``action``: a search's own candidates)."""
+    def judge(self, trees: Sequence[TreePolicy | Any], first: int | None = None) -> Verdict:
+        """Every tree on every episode (on the ``first`` episodes only, when given). A tree is a
+        ``TreePolicy`` (its spaces checked against the environment's) or anything with its
+        parallel arrays (``feature``, ``threshold``, ``children_left``, ``children_right``,
+        ``action``: a search's own candidates)."""
+        n = self.n_episodes if first is None else check_int("first", first, 1, self.n_episodes)
         trees = list(trees)
         if not trees:
             raise ValueError("judge() needs at least one tree")
@@ -162,12 +164,12 @@ class Judge:
                 check_env(tree, self.env)
         packed = pack(trees)
         if self.engine == "compiled":
-            return self._judge_compiled(packed)
-        return self._judge_python(packed)
+            return self._judge_compiled(packed, n)
+        return self._judge_python(packed, n)
 
-    def means(self, trees: Sequence[TreePolicy | Any]) -> np.ndarray:
-        """Each tree's mean return over the episodes."""
-        return self.judge(trees).means
+    def means(self, trees: Sequence[TreePolicy | Any], first: int | None = None) -> np.ndarray:
+        """Each tree's mean return over the episodes (the ``first`` ones, when given)."""
+        return self.judge(trees, first).means
 
     def states(self, tree: TreePolicy | Any, limit: int = 200_000) -> np.ndarray:
         """The observations ``tree`` meets on the episodes (episode after episode, at most
@@ -191,32 +193,32 @@ class Judge:
                                            packed.children_right, packed.action, packed.roots))  # fmt: skip
         return trees, self.n_actions, self.seeds, self.epsilon, self.max_steps
 
-    def _judge_compiled(self, packed: Packed) -> Verdict:
+    def _judge_compiled(self, packed: Packed, n: int) -> Verdict:
         import numba
 
-        shape = (packed.n_trees, self.n_episodes)
+        shape = (packed.n_trees, n)
         returns, lengths, success = np.zeros(shape), np.zeros(shape, dtype=np.int64), np.zeros(shape, dtype=np.bool_)
         chain = self._chain
         previous = numba.get_num_threads()
         numba.set_num_threads(min(self.workers, numba.config.NUMBA_NUM_THREADS))
         try:
             chain.engine.judge_episodes(
-                chain.dynamics.params, self._starts, self._start_obs, packed.feature, packed.threshold,
+                chain.dynamics.params, self._starts[:n], self._start_obs[:n], packed.feature, packed.threshold,
                 packed.children_left, packed.children_right, packed.action, packed.roots, self.n_actions,
-                self.epsilon, self.us, self.max_steps, returns, lengths, success,
+                self.epsilon, self.us[:n], self.max_steps, returns, lengths, success,
             )  # fmt: skip
         finally:
             numba.set_num_threads(previous)
         return Verdict(returns, lengths, success if chain.dynamics.reports_success else None)
 
-    def _judge_python(self, packed: Packed) -> Verdict:
-        jobs = [(t, e) for t in range(packed.n_trees) for e in range(self.n_episodes)]
+    def _judge_python(self, packed: Packed, n: int) -> Verdict:
+        jobs = [(t, e) for t in range(packed.n_trees) for e in range(n)]
         task = self._task(packed)
         if self.workers == 1 or not self._remakeable or len(jobs) < 2:
             rows = run_episodes(self.env, task, jobs, self.us)
         else:
             rows = self._run_in_pool(task, jobs)
-        shape = (packed.n_trees, self.n_episodes)
+        shape = (packed.n_trees, n)
         returns, lengths = np.zeros(shape), np.zeros(shape, dtype=np.int64)
         success = np.zeros(shape, dtype=np.int8)
         for (t, e), (total, steps, ok) in zip(jobs, rows, strict=True):
