@@ -25,11 +25,12 @@ pytestmark = pytest.mark.core
             "observation_space must be a gymnasium.spaces.Box",
         ),
         (gym.spaces.Box(0, 1, (2, 2)), gym.spaces.Discrete(2), "FlattenObservation"),
-        (
-            gym.spaces.Box(0, 1, (2,)),
-            gym.spaces.Box(0, 1, (1,)),
-            "action_space must be a gymnasium.spaces.Discrete",
-        ),
+        (gym.spaces.Box(0, 1, (2,)), gym.spaces.MultiDiscrete([2, 3]), "must be a gymnasium.spaces.Discrete or Box"),
+        (gym.spaces.Box(0, 1, (2,)), gym.spaces.Dict({"a": gym.spaces.Discrete(2)}), "Discrete or Box, got Dict"),
+        (gym.spaces.Box(0, 1, (2,)), gym.spaces.Tuple([gym.spaces.Discrete(2)]), "Discrete or Box, got Tuple"),
+        (gym.spaces.Box(0, 1, (2,)), gym.spaces.Box(0, 3, (1,), dtype=np.int64), "must hold floats"),
+        (gym.spaces.Dict({"x": gym.spaces.Box(0, 1, (2,))}), gym.spaces.Discrete(2), "must be a gymnasium.spaces.Box"),
+        (gym.spaces.Box(0, 1, (2,)), gym.spaces.Box(-np.inf, np.inf, (1,)), "infinite bounds: give the actions"),
         (gym.spaces.Box(0, 1, (2,)), gym.spaces.Discrete(2, start=1), "must start at 0"),
     ],
 )

@@ -10,12 +10,14 @@ import dataclasses
 import json
 import os
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
 
+from cqi.core.actions import ActionSet, as_bins
 from cqi.core.checks import check_real, check_seed
 from cqi.core.layout import Layout
 from cqi.core.observations import as_observation, as_reward, is_plain_observation
@@ -50,7 +52,40 @@ UNIFORM_BLOCK = 256  # act() takes its uniforms from the generator this many at 
 UNBOUNDED = 1e30  # a space bound at least this large (float32 max is 3.4e38) means "no bound"
 
 
-def check_spaces(observation_space: Any, action_space: Any) -> tuple[gym.spaces.Box, gym.spaces.Discrete]:
+@dataclass(frozen=True)
+class ActionOptions:
+    """How a learner acts in a Box action space (ignored in a Discrete one; see :mod:`cqi.core.actions`)."""
+
+    action_bins: int | None = None
+    """Box action spaces: the values per action dimension, evenly spaced from the low bound to the high one (none:
+    5); the leaves choose among them (or their combinations)"""
+    actions: tuple[tuple[float, ...], ...] | None = None
+    """Box action spaces: the continuous actions the leaves choose among, given explicitly (instead of action_bins)"""
+
+    added_later: ClassVar[tuple[str, ...]] = ("action_bins", "actions")
+
+    def __post_init__(self) -> None:
+        if self.action_bins is not None:
+            as_bins(self.action_bins, 1)
+        if self.actions is not None:
+            try:
+                rows = tuple(tuple(float(v) for v in np.atleast_1d(row)) for row in self.actions)
+            except (TypeError, ValueError):
+                raise ValueError(
+                    f"actions must be a list of actions (numbers, or lists of numbers), got {self.actions!r}"
+                ) from None
+            object.__setattr__(self, "actions", rows)
+
+    def action_set(self, space: Any) -> ActionSet | None:
+        """The actions a learner with these options chooses among in ``space`` (None: Discrete)."""
+        if isinstance(space, gym.spaces.Discrete):
+            return None
+        return ActionSet.from_space(space, bins=self.action_bins, values=self.actions)
+
+
+def check_spaces(observation_space: Any, action_space: Any) -> tuple[gym.spaces.Box, gym.spaces.Space]:
+    """The spaces a tree learner takes: a 1-D Box of observations; Discrete (from 0) or Box actions.
+    Anything else is a ValueError that names the space and the way out."""
     if not isinstance(observation_space, gym.spaces.Box):
         raise ValueError(
             f"observation_space must be a gymnasium.spaces.Box, got {type(observation_space).__name__}; "
@@ -61,10 +96,15 @@ def check_spaces(observation_space: Any, action_space: Any) -> tuple[gym.spaces.
             f"observation_space must be 1-D, got shape {observation_space.shape}; "
             "wrap the env in gymnasium.wrappers.FlattenObservation"
         )
+    if isinstance(action_space, gym.spaces.Box):
+        if np.dtype(action_space.dtype).kind != "f":
+            raise ValueError(f"a Box action space must hold floats, got {action_space.dtype}")
+        return observation_space, action_space
     if not isinstance(action_space, gym.spaces.Discrete):
         raise ValueError(
-            f"action_space must be a gymnasium.spaces.Discrete, got {type(action_space).__name__}; "
-            "discretise continuous actions with a gymnasium.ActionWrapper"
+            f"action_space must be a gymnasium.spaces.Discrete or Box, got {type(action_space).__name__}; "
+            "tree learners choose one action per leaf (wrap the env in a gymnasium.ActionWrapper that maps "
+            "Discrete or Box actions to yours)"
         )
     if int(action_space.start) != 0:
         raise ValueError(
@@ -167,9 +207,13 @@ class TreeLearner:
         self.config = config
         self.seed = resolve_seed(check_seed(seed))
         self.n_features = int(self.observation_space.shape[0])
-        self.n_actions = int(self.action_space.n)
+        self.action_set = config.action_set(self.action_space)
+        self.n_actions = int(self.action_space.n) if self.action_set is None else self.action_set.n
+        if self.n_actions >= kernels.SPLIT_FLAG:
+            raise ValueError(f"at most {kernels.SPLIT_FLAG - 1} actions are supported, got {self.n_actions}")
         self.feature_names = names_for("feature_names", feature_names, self.n_features, "x")
-        self.action_names = names_for("action_names", action_names, self.n_actions, "a")
+        default_actions = None if self.action_set is None else self.action_set.names()
+        self.action_names = names_for("action_names", action_names or default_actions, self.n_actions, "a")
         self._named = feature_names is not None, action_names is not None
         self._rng = stream(self.seed, TRAIN_EXPLORE)
         self._env_seeds = stream(self.seed, TRAIN_ENV)
@@ -268,9 +312,10 @@ class TreeLearner:
         """``obs`` as the kernels take it (see :mod:`cqi.core.observations`)."""
         return obs if is_plain_observation(obs, self.n_features) else as_observation(obs, self.n_features)
 
-    def act(self, obs: np.ndarray, epsilon: float) -> int:
+    def act(self, obs: np.ndarray, epsilon: float) -> Any:
         """Epsilon-greedy action on the leaf's Q values, from the learner's own exploration
-        stream (the one training uses; see :mod:`cqi.core.seeding`)."""
+        stream (the one training uses; see :mod:`cqi.core.seeding`): an int in a Discrete action
+        space, the chosen action's values (an array of the space's shape) in a Box one."""
         obs = self._obs(obs)
         epsilon = check_real("epsilon", epsilon, 0.0, 1.0)
         if self._next_uniform == len(self._uniforms):
@@ -281,7 +326,7 @@ class TreeLearner:
         a = kernels.checked_act(self._fb, self._ib, obs, epsilon, u)
         if a < 0:
             raise self._transition_error(a, obs, None, None, obs)
-        return a
+        return a if self.action_set is None else self.action_set.action(a)
 
     def predict(
         self,
@@ -304,6 +349,9 @@ class TreeLearner:
         if not deterministic:
             us = self._predict_rng.random(len(actions))
             actions = explore_actions(actions, self.exploration_epsilon, us, self.n_actions)
+        if self.action_set is not None:
+            values = self.action_set.actions(actions)
+            return (values[0] if single else values), None
         return (actions[0] if single else actions), None
 
     exploration_epsilon = 0.05
@@ -338,15 +386,30 @@ class TreeLearner:
         nothing.
         """
         obs, next_obs = self._obs(obs), self._obs(next_obs)
-        a = as_index(action)
-        if a is None:
-            raise ValueError(f"action must be an integer, got {action!r}")
+        a = self.action_index(action)
         r = as_reward(reward)
         self._own_buffers()
         status = kernels.observe(self._fb, self._ib, obs, a, r, next_obs, bool(terminated))
         if status < NO_SPLIT:
             raise self._transition_error(status, obs, action, reward, next_obs)
         return bool(status != NO_SPLIT)
+
+    def action_index(self, action: Any) -> int:
+        """The index of an action the environment took: an int in a Discrete space; in a Box one,
+        one of the learner's actions (its values, as ``act`` gives them)."""
+        if self.action_set is None:
+            a = as_index(action)
+            if a is None:
+                raise ValueError(f"action must be an integer, got {action!r}")
+            return a
+        a = self.action_set.index_of(action)
+        if a is None:
+            raise ValueError(
+                f"action {action!r} is not one of the learner's {self.n_actions} actions "
+                f"({', '.join(self.action_names)}); in a Box action space a learner learns only from the actions it "
+                "chooses among (learner.action_set)"
+            )
+        return a
 
     def _transition_error(self, status: int, obs: Any, action: Any, reward: Any, next_obs: Any) -> ValueError:
         if status == BAD_OBSERVATION:
@@ -444,6 +507,7 @@ class TreeLearner:
             feature_names=self.feature_names,
             action_names=self.action_names,
             metadata=self.provenance(),
+            action_set=self.action_set,
         )
 
     def provenance(self) -> dict[str, Any]:

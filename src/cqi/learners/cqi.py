@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -12,7 +12,7 @@ import numpy as np
 from cqi.core.checks import SettingError, check_int, check_real
 from cqi.core.tree import F_ALPHA, F_GAMMA, F_Q_INIT, allocate, header, leaves_in, tree_views
 from cqi.errors import PolicyFormatError
-from cqi.learners.base import TreeLearner, check_buffer_size, root_box
+from cqi.learners.base import ActionOptions, TreeLearner, check_buffer_size, root_box
 from cqi.rules.cqi import (
     ALGO_CQI,
     CQI_LAYOUT,
@@ -35,7 +35,7 @@ CANDIDATES = ("box", "data")
 
 
 @dataclass(frozen=True)
-class CQIConfig:
+class CQIConfig(ActionOptions):
     """Hyperparameters of CQI (DESIGN section 3); the paper's names are in brackets."""
 
     gamma: float = 0.8
@@ -72,9 +72,12 @@ class CQIConfig:
     leaning to those since the leaf's last split)"""
 
     # Options added after the first checkpoint format: files saved before them load with defaults.
-    added_later: ClassVar[tuple[str, ...]] = ("split_cost", "candidates", "candidate_memory")
+    added_later: ClassVar[tuple[str, ...]] = (
+        "split_cost", "candidates", "candidate_memory", *ActionOptions.added_later,
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         check_real("gamma", self.gamma, 0.0, 1.0)
         check_real("alpha", self.alpha, 0.0, 1.0, low_open=True)
         check_real("visit_decay", self.visit_decay, 0.0, 1.0, low_open=True, high_open=True)
@@ -154,6 +157,8 @@ class CQI(TreeLearner):
         split_cost: float = 0.0,
         candidates: str = "box",
         candidate_memory: int = 64,
+        action_bins: int | None = None,
+        actions: Sequence[Any] | None = None,
         seed: int | None = None,
         feature_names: Sequence[str] | None = None,
         action_names: Sequence[str] | None = None,
@@ -173,6 +178,8 @@ class CQI(TreeLearner):
             split_cost=split_cost,
             candidates=candidates,
             candidate_memory=candidate_memory,
+            action_bins=action_bins,
+            actions=None if actions is None else tuple(actions),
         )
         super().__init__(observation_space, action_space, config, seed, feature_names, action_names)
 

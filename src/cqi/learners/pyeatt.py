@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -11,7 +12,7 @@ import numpy as np
 from cqi.core.checks import check_int, check_real
 from cqi.core.tree import F_ALPHA, F_GAMMA, F_Q_INIT, allocate, header, leaves_in
 from cqi.errors import PolicyFormatError
-from cqi.learners.base import TreeLearner, check_buffer_size, root_box
+from cqi.learners.base import ActionOptions, TreeLearner, check_buffer_size, root_box
 from cqi.rules.pyeatt import (
     ALGO_PYEATT,
     F_DRIFT_RATIO,
@@ -25,7 +26,7 @@ from cqi.rules.pyeatt import (
 
 
 @dataclass(frozen=True)
-class PyeattConfig:
+class PyeattConfig(ActionOptions):
     """Hyperparameters of the Pyeatt Method (DESIGN section 4)."""
 
     gamma: float = 0.8
@@ -48,6 +49,7 @@ class PyeattConfig:
     """capacity of the tree: no split once it has this many nodes"""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         check_real("gamma", self.gamma, 0.0, 1.0)
         check_real("alpha", self.alpha, 0.0, 1.0, low_open=True)
         check_real("q_init", self.q_init, -np.inf, np.inf, low_open=True, high_open=True)
@@ -112,6 +114,8 @@ class Pyeatt(TreeLearner):
         max_candidates_per_feature: int = 32,
         min_side_size: int = 30,
         max_nodes: int = 1023,
+        action_bins: int | None = None,
+        actions: Sequence[Any] | None = None,
         seed: int | None = None,
         feature_names: Sequence[str] | None = None,
         action_names: Sequence[str] | None = None,
@@ -126,6 +130,8 @@ class Pyeatt(TreeLearner):
             max_candidates_per_feature=max_candidates_per_feature,
             min_side_size=min_side_size,
             max_nodes=max_nodes,
+            action_bins=action_bins,
+            actions=None if actions is None else tuple(actions),
         )
         super().__init__(observation_space, action_space, config, seed, feature_names, action_names)
 

@@ -29,7 +29,7 @@ def record_episode(
     os.environ.setdefault("SDL_AUDIODRIVER", "dummy")
     env = gym.make(env_id, render_mode="rgb_array", **env_kwargs)
     rng = stream(seed, EVAL_EXPLORE)
-    act = policy_actor(policy, int(env.action_space.n))
+    act = policy_actor(policy, env.action_space)
     obs, _ = env.reset(seed=env_seed(seed, EVAL_ENV))
     frames = [env.render()]
     total, success = 0.0, None

@@ -265,4 +265,5 @@ class Draft:
             feature_names=self.policy.feature_names,
             action_names=self.policy.action_names,
             metadata=metadata,
+            action_set=self.policy.action_set,
         )

@@ -192,7 +192,9 @@ def check_function_name(name: str) -> str:
 
 def to_python(policy: TreePolicy, function_name: str = "policy") -> str:
     """The source of ``def function_name(obs) -> int``: the tree as nested ``if``s on the exact
-    thresholds (``repr`` of each float), node labels as comments.
+    thresholds (``repr`` of each float), node labels as comments. A policy with an action set
+    returns the action's values as a list of floats instead (``numpy.asarray(f(obs), dtype)``,
+    reshaped to the space's shape, is ``predict``'s action).
 
     The observation is first converted to Python floats (float64), the precision ``predict``
     compares in, so the function returns exactly ``predict``'s action for every finite
@@ -207,13 +209,19 @@ def to_python(policy: TreePolicy, function_name: str = "policy") -> str:
         )
     actions = ", ".join(f"{a}: {n}" for a, n in enumerate(policy.action_names))
     features = ", ".join(f"obs[{f}]: {n}" for f, n in enumerate(policy.feature_names))
+    table = policy.action_set
+    returned = (
+        f"Returns the action index: {actions}."
+        if table is None
+        else f"Returns the action's {table.dims} value(s) as a list ({table.dtype.name} numbers; shape {table.shape})."
+    )
     lines = [
         f"def {name}(obs):",
         python_comment(
             f"    # Decision-tree policy exported by cqi ({policy.n_nodes} nodes, {policy.n_leaves} leaves)."
         ),
         python_comment(f"    # Features {features}."),
-        python_comment(f"    # Returns the action index: {actions}."),
+        python_comment(f"    # {returned}"),
         "    obs = [float(v) for v in obs]",
         f"    if len(obs) != {policy.n_features} or any(v - v != 0.0 for v in obs):  # a wrong length, NaN or inf",
         f"        raise ValueError(f'the observation must be {policy.n_features} finite numbers, got {{obs}}')",
@@ -233,5 +241,7 @@ def to_python(policy: TreePolicy, function_name: str = "policy") -> str:
             stack.append((int(policy.children_left[node]), depth + 1, "node"))
         else:
             label = python_comment(node_label(policy, node, show_id=True))
-            lines.append(f"{pad}return {int(policy.action[node])}  # {label}")
+            a = int(policy.action[node])
+            value = str(a) if table is None else repr([float(v) for v in table.values[a]])
+            lines.append(f"{pad}return {value}  # {label}")
     return "\n".join(lines) + "\n"

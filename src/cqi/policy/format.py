@@ -12,10 +12,12 @@ from typing import Any
 
 import numpy as np
 
+from cqi.core.actions import ActionSet
 from cqi.errors import PolicyFormatError
 
 FORMAT = "cqi.tree"
-VERSION = 1
+VERSION = 1  # a policy over a Discrete action space
+ACTION_SET_VERSION = 2  # a policy with an action set (a Box action space): version 1 plus "action_set"
 BRANCH_KEYS = {"id", "feature", "threshold", "left", "right"}
 LEAF_KEYS = {"id", "q"}
 OPTIONAL_KEYS = {"visits", "action"}
@@ -62,22 +64,77 @@ def _names(data: dict[str, Any], key: str) -> list[str]:
     return names
 
 
-def check_header(data: Any, fmt: str, version: int) -> dict[str, Any]:
+def check_header(data: Any, fmt: str, version: int | tuple[int, ...]) -> dict[str, Any]:
     if not isinstance(data, dict):
         raise PolicyFormatError(f"expected a JSON object, got {type(data).__name__}")
     if data.get("format") != fmt:
         raise PolicyFormatError(f'"format" must be "{fmt}", got {shown(data.get("format"))}')
     got = data.get("version")
-    if isinstance(got, bool) or got != version:
-        raise PolicyFormatError(f'unsupported "version" {shown(got)}; this cqi reads version {version}')
+    versions = (version,) if isinstance(version, int) else version
+    if isinstance(got, bool) or got not in versions:
+        known = " or ".join(map(str, versions))
+        raise PolicyFormatError(f'unsupported "version" {shown(got)}; this cqi reads version {known}')
     return data
+
+
+def action_set_of(data: Any) -> ActionSet:
+    """The ``"action_set"`` of a version-2 policy, checked."""
+    if not isinstance(data, dict) or set(data) - {"values", "low", "high", "shape", "dtype", "bins"}:
+        raise PolicyFormatError('"action_set" must be an object with values, low, high, shape, dtype (and bins)')
+    shape = data.get("shape")
+    if not isinstance(shape, list) or len(shape) > 8 or not all(_int(v, "action_set.shape") >= 1 for v in shape):
+        raise PolicyFormatError('"action_set.shape" must be a list of at most 8 positive integers')
+    d = math.prod(shape)
+    if d > 1_000:
+        raise PolicyFormatError(f'"action_set.shape" {shape} holds more than 1,000 values')
+    if data.get("dtype") not in ("float16", "float32", "float64"):
+        raise PolicyFormatError(
+            f'"action_set.dtype" must be float16, float32 or float64, got {shown(data.get("dtype"))}'
+        )
+    bounds = []
+    for key in ("low", "high"):
+        values = data.get(key)
+        if not isinstance(values, list) or len(values) != d:
+            raise PolicyFormatError(f'"action_set.{key}" must be a list of {d} numbers')
+        bounds.append([_number(v, f"action_set.{key}") for v in values])
+    rows = data.get("values")
+    if not isinstance(rows, list) or not rows:
+        raise PolicyFormatError('"action_set.values" must be a non-empty list of actions')
+    table = []
+    for i, row in enumerate(rows):
+        if not isinstance(row, list) or len(row) != d:
+            raise PolicyFormatError(f'"action_set.values[{i}]" must be a list of {d} numbers')
+        table.append([_float(v, f"action_set.values[{i}]") for v in row])
+    bins = data.get("bins")
+    if (
+        bins is not None
+        and not (isinstance(bins, int) and not isinstance(bins, bool))
+        and not (isinstance(bins, list) and all(isinstance(b, int) and not isinstance(b, bool) for b in bins))
+    ):
+        raise PolicyFormatError('"action_set.bins" must be a whole number or a list of them')
+    try:
+        return ActionSet(
+            table, bounds[0], bounds[1], shape, data["dtype"], bins=tuple(bins) if isinstance(bins, list) else bins
+        )
+    except ValueError as e:
+        raise PolicyFormatError(f'"action_set": {e}') from None
+
+
+def _number(value: Any, where: str) -> float:
+    """A bound: a number, or +-inf written as a float (JSON's Infinity)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or value != value:
+        raise PolicyFormatError(f"{where} must be a number, got {shown(value)}")
+    return float(value)
 
 
 def policy_arrays(data: Any) -> dict[str, Any]:
     """The keyword arguments of ``TreePolicy`` that ``to_dict()`` output describes, every part
     of it validated."""
-    check_header(data, FORMAT, VERSION)
-    extra = set(data) - {"format", "version", "feature_names", "action_names", "nodes", "metadata"}
+    check_header(data, FORMAT, (VERSION, ACTION_SET_VERSION))
+    with_set = data["version"] == ACTION_SET_VERSION
+    if with_set != ("action_set" in data):
+        raise PolicyFormatError('a version 2 policy has an "action_set", a version 1 policy none')
+    extra = set(data) - {"format", "version", "feature_names", "action_names", "nodes", "metadata", "action_set"}
     if extra:
         raise PolicyFormatError(f"unknown top-level keys {sorted(shown(k) for k in extra)}")
     metadata = data.get("metadata", {})
@@ -156,4 +213,5 @@ def policy_arrays(data: Any) -> dict[str, Any]:
         feature_names=feature_names,
         action_names=action_names,
         metadata=metadata,
+        action_set=action_set_of(data["action_set"]) if with_set else None,
     )

@@ -9,6 +9,7 @@ policy is frozen; after an edit the two may disagree, and ``action`` is what the
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -16,6 +17,7 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from cqi.core.actions import ActionSet
 from cqi.core.checks import check_seed
 from cqi.core.observations import as_observation
 from cqi.core.seeding import PREDICT_EXPLORE, explore_actions, resolve_seed, stream
@@ -23,7 +25,7 @@ from cqi.core.tree import explore_action, leaf_of
 from cqi.errors import PolicyFormatError
 from cqi.policy.editing import Draft, as_index, as_threshold
 from cqi.policy.export import condition, node_label, to_dot, to_python, to_text
-from cqi.policy.format import FORMAT, VERSION, policy_arrays
+from cqi.policy.format import ACTION_SET_VERSION, FORMAT, VERSION, policy_arrays
 
 
 @njit(cache=True)
@@ -68,6 +70,7 @@ class TreePolicy:
         action_names: Sequence[str] | None = None,
         n_features: int | None = None,
         metadata: dict[str, Any] | None = None,
+        action_set: ActionSet | None = None,
     ) -> None:
         self.feature = np.array(feature, dtype=np.int64)
         self.threshold = np.array(threshold, dtype=np.float64)
@@ -84,8 +87,13 @@ class TreePolicy:
         if n_features is None:
             n_features = len(feature_names) if feature_names is not None else int(self.feature.max()) + 1
         self.feature_names = list(feature_names) if feature_names is not None else default_names("x", n_features)
-        self.action_names = list(action_names) if action_names is not None else default_names("a", n_actions)
+        if action_names is None:
+            action_names = action_set.names() if action_set is not None else default_names("a", n_actions)
+        self.action_names = list(action_names)
         self.metadata = dict(metadata or {})
+        self.action_set = action_set
+        if action_set is not None and action_set.n != n_actions:
+            raise PolicyFormatError(f"the action set has {action_set.n} actions, the leaves' Q values {n_actions}")
         validate_tree(self)
         for arr in (
             self.feature,
@@ -143,7 +151,9 @@ class TreePolicy:
         episode_start: Any = None,
         deterministic: bool = True,
     ) -> tuple[np.ndarray, None]:
-        """Actions for one observation (shape ``(n_features,)``) or a batch.
+        """Actions for one observation (shape ``(n_features,)``) or a batch: action indices, or,
+        for a policy with an ``action_set`` (a Box action space), the actions' values as arrays
+        of the space's shape and dtype (a batch stacks them).
 
         ``deterministic=False`` is epsilon-greedy at ``exploration_epsilon`` (0.05, the paper's)
         with one uniform per observation, the rule training and evaluation use, drawn from the
@@ -158,6 +168,9 @@ class TreePolicy:
         if not deterministic:
             us = self.exploration_rng.random(len(actions))
             actions = explore_actions(actions, self.exploration_epsilon, us, self.n_actions)
+        if self.action_set is not None:
+            values = self.action_set.actions(actions)
+            return (values[0] if single else values), None
         return (actions[0] if single else actions), None
 
     exploration_epsilon = 0.05
@@ -175,7 +188,8 @@ class TreePolicy:
     # -- conversion -------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict: ``{"format": "cqi.tree", "version": 1, "feature_names",
-        "action_names", "nodes"}``; node 0 is the root."""
+        "action_names", "nodes"}``; node 0 is the root. A policy acting in a Box action space adds
+        its ``"action_set"`` and is version 2 (older readers refuse it rather than misread it)."""
         nodes: list[dict[str, Any]] = []
         for n in range(self.n_nodes):
             node: dict[str, Any] = {"id": n}
@@ -193,11 +207,13 @@ class TreePolicy:
             nodes.append(node)
         out: dict[str, Any] = {
             "format": FORMAT,
-            "version": VERSION,
+            "version": VERSION if self.action_set is None else ACTION_SET_VERSION,
             "feature_names": list(self.feature_names),
             "action_names": list(self.action_names),
             "nodes": nodes,
         }
+        if self.action_set is not None:
+            out["action_set"] = self.action_set.to_dict()
         if self.metadata:
             out["metadata"] = self.metadata
         return out
@@ -282,9 +298,16 @@ class TreePolicy:
         )
 
     # -- editing ----------------------------------------------------------------------------
-    def action_index(self, action: int | str) -> int:
-        """The index of an action given by index or by name; ``ValueError`` naming the choices."""
+    def action_index(self, action: int | str | Any) -> int:
+        """The index of an action given by index or by name (or, with an action set, by its
+        value: a number, or a list of numbers, that is one of the set's actions); ``ValueError``
+        naming the choices."""
         choices = f"an index 0..{self.n_actions - 1} or a name ({', '.join(self.action_names)})"
+        if self.action_set is not None and not isinstance(action, (str, int, np.integer)):
+            found = self.action_set.index_of(action) if np.asarray(action).dtype.kind in "fiu" else None
+            if found is None:
+                raise ValueError(f"action {action!r} is not one of this policy's actions; give {choices}")
+            return found
         if isinstance(action, str):
             matches = [i for i, name in enumerate(self.action_names) if name == action]
             if len(matches) != 1:
@@ -406,6 +429,21 @@ class TreePolicy:
                 root = top if node == root else root
         size = len(draft.subtree(root))
         return draft.build(root, [dict(edit="simplify", nodes_before=self.n_nodes, nodes_after=size)])
+
+    def with_metadata(self, metadata: dict[str, Any]) -> TreePolicy:
+        """The same tree with other ``metadata`` (provenance: how it was made)."""
+        return TreePolicy(
+            self.feature, self.threshold, self.children_left, self.children_right, self.q, action=self.action,
+            visits=self.visits, feature_names=self.feature_names, action_names=self.action_names,
+            metadata=metadata, action_set=self.action_set,
+        )  # fmt: skip
+
+    def with_edit(self, record: dict[str, Any], base: dict[str, Any] | None = None) -> TreePolicy:
+        """This tree with ``record`` appended to the edits of ``base`` (default: its own metadata)."""
+        metadata = copy.deepcopy(self.metadata if base is None else base)
+        edits = metadata.get("edits")
+        metadata["edits"] = [*edits, record] if isinstance(edits, list) else [record]
+        return self.with_metadata(metadata)
 
     def __repr__(self) -> str:
         return f"TreePolicy(n_nodes={self.n_nodes}, n_features={self.n_features}, n_actions={self.n_actions})"

@@ -19,13 +19,13 @@ returns and their agreement on the data. (``TreePolicy.simplify`` is the lossles
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
+from cqi.core.actions import ActionSet
 from cqi.core.checks import check_int, check_real, check_seed
 from cqi.core.seeding import DISTILL_ROLLOUT, DISTILL_VALIDATE, env_seed, resolve_seed, stream
 from cqi.learners.base import env_names
@@ -57,19 +57,30 @@ class Distillation:
         return self.teacher_reward - self.student_reward
 
 
-def rollout_states(policy: Any, env: gym.Env, steps: int, epsilon: float, rng: np.random.Generator) -> np.ndarray:
-    """The states ``policy`` visits in ``steps`` steps of ``env``, acting epsilon-greedily."""
+def rollout_states(
+    policy: Any,
+    env: gym.Env,
+    steps: int,
+    epsilon: float,
+    rng: np.random.Generator,
+    action_set: ActionSet | None = None,
+) -> np.ndarray:
+    """The states ``policy`` visits in ``steps`` steps of ``env``, acting epsilon-greedily (a
+    random action: one of ``action_set``'s in a Box action space)."""
     obs, _ = env.reset(seed=int(rng.integers(0, 2**31 - 1)))
-    n_actions = int(env.action_space.n)
+    n_actions = int(env.action_space.n) if action_set is None else action_set.n
     states = np.empty((steps, np.asarray(obs).shape[0]))
     us = rng.random(steps)
     for i in range(steps):
         states[i] = obs
         u = us[i]
         if u < epsilon:
-            action = min(int(u / epsilon * n_actions), n_actions - 1)
-        else:
+            index = min(int(u / epsilon * n_actions), n_actions - 1)
+            action = index if action_set is None else action_set.action(index)
+        elif action_set is None:
             action = int(np.asarray(policy.predict(obs)[0]).reshape(-1)[0])
+        else:
+            action = policy.predict(obs)[0]
         obs, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             obs, _ = env.reset()
@@ -77,7 +88,12 @@ def rollout_states(policy: Any, env: gym.Env, steps: int, epsilon: float, rng: n
 
 
 def student_policy(
-    teacher: Teacher, X: np.ndarray, arrays: tuple, weights: np.ndarray, names: tuple[list[str], list[str]]
+    teacher: Teacher,
+    X: np.ndarray,
+    arrays: tuple,
+    weights: np.ndarray,
+    names: tuple[list[str], list[str]],
+    action_set: ActionSet | None = None,
 ) -> TreePolicy:
     """The fitted tree as a TreePolicy: each node's Q the teacher's Q averaged over the states
     that reach it when the teacher has Q values (so that learning can go on from it), else 0;
@@ -95,7 +111,7 @@ def student_policy(
         visits[right[node]] = len(members[right[node]]) / total
     return TreePolicy(
         feature, threshold, left, right, q, action=action, visits=visits, feature_names=names[0],
-        action_names=names[1],
+        action_names=names[1], action_set=action_set,
     )  # fmt: skip
 
 
@@ -115,6 +131,7 @@ def distill(
     validation_steps: int = 20_000,
     validation_epsilon: float = 0.0,
     polish: int | str = "auto",
+    action_set: ActionSet | None = None,
     seed: int | None = None,
 ) -> Distillation:
     """A tree of at most ``max_leaves`` leaves (``2 * max_leaves - 1`` nodes, fewer after the
@@ -135,8 +152,12 @@ def distill(
     polished student if it does at least as well on the validation steps: imitation alone puts
     thresholds where the teacher's decisions change, not where the return is best. ``"auto"``:
     2,000 on an environment with compiled dynamics (a fraction of a second), 0 on others (where
-    each variant costs whole episodes in Python: give a number to polish there too). ``seed``
-    gives every draw (:mod:`cqi.core.seeding`).
+    each variant costs whole episodes in Python: give a number to polish there too).
+
+    In a Box action space the student chooses among ``action_set``'s actions (default: a tree
+    teacher's own set, else :meth:`cqi.core.actions.ActionSet.from_space`'s grid), each state
+    labelled with the one nearest to the teacher's action. ``seed`` gives every draw
+    (:mod:`cqi.core.seeding`).
     """
     check_int("max_leaves", max_leaves, 1)
     check_int("states", states, 1)
@@ -148,30 +169,34 @@ def distill(
         check_int("polish", polish, 0)
     if weights not in WEIGHTS:
         raise ValueError(f"weights must be one of {', '.join(map(repr, WEIGHTS))}, got {weights!r}")
-    guide = as_teacher(teacher, env)
+    if isinstance(env.action_space, gym.spaces.Box) and action_set is None:
+        own = teacher.action_set if isinstance(teacher, TreePolicy) else None
+        action_set = own if own is not None else ActionSet.from_space(env.action_space)
+    guide = as_teacher(teacher, env, action_set)
     if weights == "auto":
         weights = "viper" if guide.has_q_values else "uniform"
     if weights != "uniform" and not guide.has_q_values:
         raise ValueError(f"weights={weights!r} needs a teacher with Q values; {guide.name} has none: use 'uniform'")
     if isinstance(teacher, TreePolicy):
         check_env(teacher, env)
+    if isinstance(teacher, TreePolicy) and teacher.action_set == guide.action_set:
         names = (teacher.feature_names, teacher.action_names)
     else:
-        names = env_feature_and_action_names(env)
+        names = env_feature_and_action_names(env, guide.action_set)
     seed = resolve_seed(check_seed(seed))
     rng = stream(seed, DISTILL_ROLLOUT)
     validation_seed = env_seed(seed, DISTILL_VALIDATE)
     validation = dict(steps=validation_steps, epsilon=validation_epsilon, seed=validation_seed)
     judged = teacher if isinstance(teacher, TreePolicy) else guide
     teacher_reward = evaluate(judged, env, **validation).mean_episode_reward
-    X = rollout_states(guide, env, states, exploration, rng)
+    X = rollout_states(guide, env, states, exploration, rng, guide.action_set)
     y = guide.actions(X)
     best: tuple[tuple[float, int], TreePolicy, int, float] | None = None
     log = []
     for k in range(rounds + 1):
         w = state_weights(guide, X, weights)
         arrays = fit_tree(X, y, w, guide.n_actions, max_leaves)
-        student = student_policy(guide, X, arrays, w, names).simplify()
+        student = student_policy(guide, X, arrays, w, names, guide.action_set).simplify()
         agreement = float(np.mean(student.predict(X)[0] == y))
         reward = evaluate(student, env, **validation).mean_episode_reward
         log.append(dict(round=k, states=len(X), agreement=agreement, reward=reward, nodes=student.n_nodes))
@@ -179,7 +204,7 @@ def distill(
         if best is None or key > best[0]:
             best = (key, student, k, agreement)
         if k < rounds:
-            more = rollout_states(student, env, max(1, states // 2), exploration, rng)
+            more = rollout_states(student, env, max(1, states // 2), exploration, rng, guide.action_set)
             X, y = np.concatenate([X, more]), np.concatenate([y, guide.actions(more)])
     assert best is not None
     (reward, _), student, chosen, agreement = best
@@ -204,18 +229,12 @@ def distill(
         and student is polished.policy, seed=seed,
     )  # fmt: skip
     if isinstance(teacher, TreePolicy):
-        metadata = copy.deepcopy(teacher.metadata)
+        provenance = teacher.metadata
     else:
-        metadata = {"teacher": guide.name, "cqi_version": __version__}
+        provenance = {"teacher": guide.name, "cqi_version": __version__}
         if (made := env_record(env)) is not None:
-            metadata["env"] = made
-    edits = metadata.get("edits")
-    metadata["edits"] = [*edits, record] if isinstance(edits, list) else [record]
-    student = TreePolicy(
-        student.feature, student.threshold, student.children_left, student.children_right, student.q,
-        action=student.action, visits=student.visits, feature_names=student.feature_names,
-        action_names=student.action_names, metadata=metadata,
-    )  # fmt: skip
+            provenance["env"] = made
+    student = student.with_edit(record, base=provenance)
     return Distillation(student, teacher_reward, reward, agreement, chosen, log)
 
 
@@ -243,12 +262,13 @@ def q_gap(teacher: TreePolicy, X: np.ndarray) -> np.ndarray:
     return gap_weights(teacher.q[leaves], "q_gap")
 
 
-def env_feature_and_action_names(env: gym.Env) -> tuple[list[str], list[str]]:
-    """The environment's feature and action names (its own, or those documented for Gymnasium's),
-    else ``x0..`` and ``a0..``."""
-    n_features, n_actions = int(env.observation_space.shape[0]), int(env.action_space.n)
+def env_feature_and_action_names(env: gym.Env, action_set: ActionSet | None) -> tuple[list[str], list[str]]:
+    """The environment's feature and action names (its own, or those documented for Gymnasium's;
+    an action set's values), else ``x0..`` and ``a0..``."""
+    n_features = int(env.observation_space.shape[0])
+    n_actions = int(env.action_space.n) if action_set is None else action_set.n
     features = env_names(env, "feature_names")
-    actions = env_names(env, "action_names")
+    actions = env_names(env, "action_names") if action_set is None else action_set.names()
     return (
         features if features and len(features) == n_features else default_names("x", n_features),
         actions if actions and len(actions) == n_actions else default_names("a", n_actions),

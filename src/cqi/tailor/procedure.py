@@ -355,11 +355,7 @@ def with_record(policy: TreePolicy, procedure: Procedure, outcome: Outcome) -> T
     if not procedure.plain:
         metadata["procedure"] = {**dataclasses.asdict(procedure), "seed": outcome.seed, **outcome.record()}
         metadata["procedure"].pop("distillation", None)
-    return TreePolicy(
-        policy.feature, policy.threshold, policy.children_left, policy.children_right, policy.q,
-        action=policy.action, visits=policy.visits, feature_names=policy.feature_names,
-        action_names=policy.action_names, metadata=metadata,
-    )  # fmt: skip
+    return policy.with_metadata(metadata)
 
 
 def train(

@@ -512,7 +512,7 @@ def refine(
     check_int("restart", restart, 0)
     started = time.monotonic()
     validation_seeds, search_seeds, rng = episode_seeds(seed, restart, validation_episodes, search_episodes)
-    common = dict(epsilon=epsilon, max_steps=max_steps, engine=engine, workers=workers)
+    common = dict(epsilon=epsilon, max_steps=max_steps, engine=engine, workers=workers, action_set=policy.action_set)
     with (
         Judge(env, search_seeds, explore_seed=int(rng.integers(2**63)), **common) as search,
         Judge(env, validation_seeds, explore_seed=env_seed(seed, REFINE_VALIDATE), **common) as validation,
@@ -602,16 +602,7 @@ def episode_seeds(
 
 def with_refine_record(result: Refinement, given: TreePolicy) -> Refinement:
     """``result`` whose policy's metadata lists the refinement among its edits."""
-    import copy
     import dataclasses
 
-    metadata = copy.deepcopy(given.metadata)
-    record = dict(edit="refine", **result.record())
-    edits = metadata.get("edits")
-    metadata["edits"] = [*edits, record] if isinstance(edits, list) else [record]
-    p = result.policy
-    policy = TreePolicy(
-        p.feature, p.threshold, p.children_left, p.children_right, p.q, action=p.action, visits=p.visits,
-        feature_names=p.feature_names, action_names=p.action_names, metadata=metadata,
-    )  # fmt: skip
+    policy = result.policy.with_edit(dict(edit="refine", **result.record()), base=given.metadata)
     return dataclasses.replace(result, policy=policy)

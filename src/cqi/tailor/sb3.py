@@ -64,7 +64,7 @@ def same_space(a: gym.Space, b: gym.Space) -> bool:
     return a == b
 
 
-def sb3_teacher(model: Any, env: gym.Env) -> Teacher:
+def sb3_teacher(model: Any, env: gym.Env, action_set: Any = None) -> Teacher:
     """An SB3 model as a teacher: its greedy actions in batches, and, for a DQN, its Q values."""
     sb3 = import_sb3()
 
@@ -80,4 +80,4 @@ def sb3_teacher(model: Any, env: gym.Env) -> Teacher:
             with torch.no_grad():
                 return model.q_net(obs).cpu().numpy().astype(np.float64)
 
-    return Teacher(act, env, type(model).__name__, batch_act=act, q_values=q_values)
+    return Teacher(act, env, type(model).__name__, batch_act=act, q_values=q_values, action_set=action_set)

@@ -152,6 +152,7 @@ def to_policy(shape: Shape, like: TreePolicy, metadata: dict[str, Any]) -> TreeP
     return TreePolicy(
         f.feature, f.threshold, f.children_left, f.children_right, q, action=np.where(f.feature < 0, f.action, -1),
         feature_names=like.feature_names, action_names=like.action_names, metadata=metadata,
+        action_set=like.action_set,
     )  # fmt: skip
 
 

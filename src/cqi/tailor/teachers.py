@@ -25,6 +25,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from cqi.core.actions import ActionSet
 from cqi.policy.tree_policy import TreePolicy, leaves_of
 
 NAMED = ("gymnasium:lunar_lander.heuristic",)
@@ -33,7 +34,10 @@ NAMED = ("gymnasium:lunar_lander.heuristic",)
 class Teacher:
     """A teacher's actions (and Q values, when it has them) for states of ``env``.
 
-    ``predict`` has SB3's shape, so :func:`cqi.evaluate` judges a teacher like any policy.
+    ``actions`` and ``action`` give action indices: the teacher's own in a Discrete action space;
+    in a Box one, the index of the action of ``action_set`` nearest to the teacher's (each
+    dimension in units of its range). ``predict`` has SB3's shape and gives the teacher's actions
+    as it acts, so :func:`cqi.evaluate` judges a teacher like any policy.
     """
 
     def __init__(
@@ -44,30 +48,40 @@ class Teacher:
         *,
         batch_act: Callable[[np.ndarray], Any] | None = None,
         q_values: Callable[[np.ndarray], Any] | None = None,
+        action_set: ActionSet | None = None,
     ) -> None:
-        if not isinstance(env.action_space, gym.spaces.Discrete) or int(env.action_space.start) != 0:
+        space = env.action_space
+        if isinstance(space, gym.spaces.Box):
+            if action_set is None:
+                raise ValueError(f"a teacher in the Box action space {space} needs the student's action set")
+            problem = action_set.fits(space)
+            if problem:
+                raise ValueError(problem)
+        elif not isinstance(space, gym.spaces.Discrete) or int(space.start) != 0:
             raise ValueError(
-                f"distillation needs a Discrete action space starting at 0, got {env.action_space} "
+                f"distillation needs a Discrete action space starting at 0, or a Box, got {space} "
                 "(wrap the environment in a gymnasium.ActionWrapper)"
             )
         self._act, self._batch_act, self._q = act, batch_act, q_values
         self.name = name
-        self.n_actions = int(env.action_space.n)
+        self.space = space
+        self.action_set = action_set if isinstance(space, gym.spaces.Box) else None
+        self.n_actions = int(space.n) if self.action_set is None else self.action_set.n
 
     @property
     def has_q_values(self) -> bool:
         return self._q is not None
 
     def action(self, obs: np.ndarray) -> int:
-        """The teacher's action in one state, checked."""
-        return self._checked(self._call(self._act, obs), obs)
+        """The teacher's action in one state, as an index (checked)."""
+        return self._index(self._call(self._act, obs), obs)
 
     def actions(self, X: np.ndarray) -> np.ndarray:
-        """The teacher's actions in the states ``X`` (rows), checked."""
+        """The teacher's actions in the states ``X`` (rows), as indices (checked)."""
         if self._batch_act is not None:
             out = np.asarray(self._call(self._batch_act, X))
-            if out.shape == (len(X),):
-                return np.array([self._checked(a, x) for a, x in zip(out.tolist(), X, strict=True)], dtype=np.int64)
+            if len(out) == len(X) and (self.action_set is not None or out.shape == (len(X),)):
+                return np.array([self._index(a, x) for a, x in zip(out, X, strict=True)], dtype=np.int64)
         return np.array([self.action(x) for x in X], dtype=np.int64)
 
     def q_values(self, X: np.ndarray) -> np.ndarray:
@@ -87,10 +101,13 @@ class Teacher:
     def predict(
         self, observation: np.ndarray, state: Any = None, episode_start: Any = None, deterministic: bool = True
     ) -> tuple[Any, None]:
+        """The teacher's own action (a Discrete index, or its continuous values), checked."""
         obs = np.asarray(observation)
         if obs.ndim == 2:
-            return self.actions(obs), None
-        return self.action(obs), None
+            return np.array([self.predict(x)[0] for x in obs]), None
+        raw = self._call(self._act, obs)
+        self._index(raw, obs)
+        return (int(whole_number(raw)) if self.action_set is None else np.asarray(raw, dtype=self.space.dtype)), None
 
     def _call(self, fn: Callable[[np.ndarray], Any], x: np.ndarray) -> Any:
         try:
@@ -99,10 +116,18 @@ class Teacher:
             shown = np.array2string(np.asarray(x), precision=4, threshold=8)
             raise ValueError(f"the teacher {self.name} raised {type(e).__name__}: {e} (on the state {shown})") from e
 
-    def _checked(self, action: Any, obs: np.ndarray) -> int:
+    def _index(self, action: Any, obs: np.ndarray) -> int:
+        shown = np.array2string(np.asarray(obs), precision=4, threshold=8)
+        if self.action_set is not None:
+            values = np.asarray(action, dtype=np.float64) if np.asarray(action).dtype.kind in "fiub" else None
+            if values is None or values.size != self.action_set.dims or not np.isfinite(values).all():
+                raise ValueError(
+                    f"the teacher {self.name} gave the action {action!r} for the state {shown}, which is not "
+                    f"{self.action_set.dims} finite number(s) of the action space {self.space}"
+                )
+            return int(self.action_set.nearest(values.reshape(1, -1))[0])
         a = whole_number(action)
         if a is None or not 0 <= a < self.n_actions:
-            shown = np.array2string(np.asarray(obs), precision=4, threshold=8)
             raise ValueError(
                 f"the teacher {self.name} gave the action {action!r} for the state {shown}, which is not in the "
                 f"environment's action space Discrete({self.n_actions}); a teacher must give one of its actions"
@@ -124,28 +149,32 @@ def whole_number(action: Any) -> int | None:
     return None
 
 
-def as_teacher(teacher: Any, env: gym.Env) -> Teacher:
-    """``teacher`` (see the module docstring) as a :class:`Teacher` for ``env``."""
+def as_teacher(teacher: Any, env: gym.Env, action_set: ActionSet | None = None) -> Teacher:
+    """``teacher`` (see the module docstring) as a :class:`Teacher` for ``env`` (in a Box action
+    space, labelling with the nearest of ``action_set``'s actions)."""
     if isinstance(teacher, Teacher):
         return teacher
     if isinstance(teacher, str):
-        return as_teacher(named_teacher(teacher, env), env)
+        return as_teacher(named_teacher(teacher, env), env, action_set)
     if isinstance(teacher, TreePolicy):
-        return tree_teacher(teacher, env)
+        return tree_teacher(teacher, env, action_set)
     if is_sb3_model(teacher):
         from cqi.tailor.sb3 import sb3_teacher
 
-        return sb3_teacher(teacher, env)
+        return sb3_teacher(teacher, env, action_set)
     q = getattr(teacher, "q_values", None)
     q = q if callable(q) else None
     predict = getattr(teacher, "predict", None)
     if callable(predict):
         # One state at a time: an object written for one observation may index a batch wrongly
         # and still return an array of the right length.
-        return Teacher(lambda x: predict(x, deterministic=True)[0], env, type(teacher).__name__, q_values=q)
+        def act(x: np.ndarray) -> Any:
+            return predict(x, deterministic=True)[0]
+
+        return Teacher(act, env, type(teacher).__name__, q_values=q, action_set=action_set)
     if callable(teacher):
         name = getattr(teacher, "__name__", type(teacher).__name__)
-        return Teacher(teacher, env, name, q_values=q)
+        return Teacher(teacher, env, name, q_values=q, action_set=action_set)
     raise TypeError(
         f"a teacher is a TreePolicy, a callable obs -> action, an object with predict(obs) -> (action, state), or a "
         f"name such as 'MODULE:ATTR'; got {type(teacher).__name__}"
@@ -158,8 +187,9 @@ def is_sb3_model(teacher: Any) -> bool:
     return sb3 is not None and isinstance(teacher, sb3.common.base_class.BaseAlgorithm)
 
 
-def tree_teacher(policy: TreePolicy, env: gym.Env) -> Teacher:
-    """A tree as a teacher: its actions, and its leaves' Q values."""
+def tree_teacher(policy: TreePolicy, env: gym.Env, action_set: ActionSet | None = None) -> Teacher:
+    """A tree as a teacher: its actions, and its leaves' Q values (when the student chooses among
+    the same actions)."""
 
     def q(X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=np.float64))
@@ -168,8 +198,9 @@ def tree_teacher(policy: TreePolicy, env: gym.Env) -> Teacher:
     def batch(X: np.ndarray) -> np.ndarray:
         return policy.predict(np.asarray(X, dtype=np.float64))[0]
 
+    same = action_set is None or action_set == policy.action_set
     return Teacher(lambda x: policy.predict(np.asarray(x, dtype=np.float64))[0], env, "TreePolicy",
-                   batch_act=batch, q_values=q)  # fmt: skip
+                   batch_act=batch, q_values=q if same else None, action_set=action_set)  # fmt: skip
 
 
 def named_teacher(name: str, env: gym.Env) -> Any:

@@ -74,7 +74,7 @@ from cqi.core.tree import (
 )
 from cqi.errors import PolicyFormatError
 from cqi.files import atomic_output
-from cqi.policy.format import check_header, shown
+from cqi.policy.format import action_set_of, check_header, shown
 from cqi.policy.io import check_max_bytes, open_regular, parse_json
 from cqi.policy.tree_policy import TreePolicy
 
@@ -116,6 +116,8 @@ def save_learner(agent: TreeLearner, path: str | os.PathLike[str]) -> Path:
         "next_uniform": agent._next_uniform,
         "env": agent.env_record,
     }
+    if agent.action_set is not None:  # a Box action space: the actions the leaves choose among
+        meta["action_set"] = agent.action_set.to_dict()
     arrays = {
         "fb": agent._fb,
         "ib": agent._ib,
@@ -428,7 +430,7 @@ def _fresh_learner(cls: type, meta: dict[str, Any], archive: zipfile.ZipFile, bu
             space = gym.spaces.Box(low, high, dtype=low.dtype)
             agent = cls(
                 space,
-                gym.spaces.Discrete(n_actions),
+                action_space_of(meta, n_actions),
                 **config,
                 seed=meta.get("seed"),
                 feature_names=meta.get("feature_names"),
@@ -436,8 +438,21 @@ def _fresh_learner(cls: type, meta: dict[str, Any], archive: zipfile.ZipFile, bu
             )
     except (ValueError, TypeError, ArithmeticError) as e:
         raise PolicyFormatError(f"the saved learner's settings are invalid: {str(e)[:200]}") from None
+    if "action_set" in meta and agent.action_set != action_set_of(meta["action_set"]):
+        raise PolicyFormatError("the saved action set is not the one the saved settings make")
     agent._named = tuple(names_given)
     return agent
+
+
+def action_space_of(meta: dict[str, Any], n_actions: int) -> gym.spaces.Space:
+    """The learner's action space: Discrete, or the Box its saved action set acts in."""
+    if "action_set" not in meta:
+        return gym.spaces.Discrete(n_actions)
+    actions = action_set_of(meta["action_set"])
+    if actions.n != n_actions:
+        raise PolicyFormatError(f"the saved action set has {actions.n} actions, n_actions says {n_actions}")
+    low, high = actions.low.reshape(actions.shape), actions.high.reshape(actions.shape)
+    return gym.spaces.Box(low.astype(actions.dtype), high.astype(actions.dtype), dtype=actions.dtype)
 
 
 def _env_record(record: Any) -> dict[str, Any] | None:

@@ -69,13 +69,16 @@ def evaluate(
         )
     rng = stream(seed, EVAL_EXPLORE)
     obs, _ = env.reset(seed=env_seed(seed, EVAL_ENV))
-    chain, why = find_chain(env) if engine != "python" else (None, "")  # (the dynamics read the state reset drew)
+    actions = policy.action_set if isinstance(policy, TreePolicy) else None
+    chain, why = (
+        find_chain(env, actions) if engine != "python" else (None, "")
+    )  # (the dynamics read the state reset drew)
     if engine == "compiled" and chain is None:
         raise ValueError(f"engine='compiled' cannot run on this environment: {why}; use engine='python' or 'auto'")
     with tqdm(total=n_steps, unit="step", unit_scale=True, disable=not progress_bar, desc="evaluate") as bar:
         if chain is not None and isinstance(policy, TreePolicy):
             return fused_evaluation(policy, chain, obs, n_steps, eps, rng, CHUNK_STEPS, seed, bar.update)
-        act = policy_actor(policy, int(env.action_space.n))
+        act = policy_actor(policy, env.action_space, eps)
         tally = EpisodeTally()
         ep_reward, ep_steps = 0.0, 0
         done = 0
@@ -95,8 +98,9 @@ def evaluate(
     return summarize(tally, n_nodes, n_steps, eps, seed=seed, unfinished_steps=ep_steps)
 
 
-def policy_actor(policy: Any, n_actions: int) -> Any:
-    """``act(obs, epsilon, u) -> action`` for a TreePolicy (compiled) or any SB3-style policy."""
+def policy_actor(policy: Any, space: gym.Space, epsilon: float = 0.0) -> Any:
+    """``act(obs, epsilon, u) -> action`` (what ``env.step`` takes) for a TreePolicy (compiled
+    routing; in a Box action space, the chosen action's values) or any SB3-style policy."""
     if isinstance(policy, TreePolicy):
         arrays = (
             policy.feature,
@@ -105,17 +109,31 @@ def policy_actor(policy: Any, n_actions: int) -> Any:
             policy.children_right,
             policy.action,
         )
-        n_features = policy.n_features
+        n_features, n_actions, actions = policy.n_features, policy.n_actions, policy.action_set
+        rows = None if actions is None else [actions.action(i) for i in range(actions.n)]
 
-        def act_tree(obs: Any, epsilon: float, u: float) -> int:
+        def act_tree(obs: Any, epsilon: float, u: float) -> Any:
             x = as_observation(obs, n_features, finite=True)
-            return int(policy_act(*arrays, n_actions, x, epsilon, u))
+            a = int(policy_act(*arrays, n_actions, x, epsilon, u))
+            return a if rows is None else rows[a].copy()
 
         return act_tree
     if not callable(getattr(policy, "predict", None)):
         raise TypeError(
             f"cannot evaluate {type(policy).__name__}: it is not a learner, a TreePolicy, or has no predict()"
         )
+    if not isinstance(space, gym.spaces.Discrete):
+        if epsilon > 0:
+            raise ValueError(
+                f"epsilon {epsilon} explores among a policy's actions: in the action space {space} only a TreePolicy "
+                "(its action set) has them; evaluate with epsilon=0"
+            )
+
+        def act_values(obs: Any, epsilon: float, u: float) -> Any:
+            return policy.predict(obs, deterministic=True)[0]
+
+        return act_values
+    n_actions = int(space.n)
 
     def act_predict(obs: Any, epsilon: float, u: float) -> int:
         explore = explore_action(epsilon, u, n_actions)

@@ -26,6 +26,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import OrderEnforcing, PassiveEnvChecker, TimeLimit
 
+from cqi.core.actions import ActionSet
 from cqi.envs.compiled import CompiledDynamics, dynamics_for
 from cqi.policy.tree_policy import TreePolicy
 from cqi.training.engine_template import (
@@ -86,13 +87,14 @@ class Chain:
             checker.checked_step = True
 
 
-def fused_chain(env: gym.Env) -> Chain | None:
-    """The environment under ``env`` with its compiled dynamics, if only pass-through wrappers sit
+def fused_chain(env: gym.Env, actions: ActionSet | None = None) -> Chain | None:
+    """The environment under ``env`` with its compiled dynamics (acting from ``actions``, the
+    learner's or policy's action set, in a Box action space), if only pass-through wrappers sit
     on top of it and it does not render; else None (the generic loop runs)."""
-    return find_chain(env)[0]
+    return find_chain(env, actions)[0]
 
 
-def find_chain(env: gym.Env) -> tuple[Chain | None, str]:
+def find_chain(env: gym.Env, actions: ActionSet | None = None) -> tuple[Chain | None, str]:
     """``(chain, "")``, or ``(None, why the fused loops cannot run env)``."""
     time_limit, checkers = None, []
     layer = env
@@ -111,6 +113,12 @@ def find_chain(env: gym.Env) -> tuple[Chain | None, str]:
     dynamics = dynamics_for(layer)
     if dynamics is None:
         return None, f"{type(layer).__name__} offers no compiled dynamics (see cqi.envs.compiled)"
+    if (dynamics.action_dims > 0) != (actions is not None):
+        return None, "the compiled dynamics and the policy disagree on the kind of action space"
+    if actions is not None:
+        if actions.dims != dynamics.action_dims:
+            return None, f"the dynamics act with {dynamics.action_dims} values, the policy's actions {actions.dims}"
+        dynamics = dynamics.with_actions(actions.values)
     engine = engine_for(dynamics)
     if engine is None:
         return None, f"the compiled dynamics of {type(layer).__name__} cannot be imported by name"
@@ -157,7 +165,7 @@ class FusedLoop:
 
 
 def fused_training_loop(agent: TreeLearner, env: gym.Env, obs: np.ndarray, stop_on_split: bool) -> FusedLoop | None:
-    chain = fused_chain(env)
+    chain = fused_chain(env, agent.action_set)
     return None if chain is None else FusedLoop(agent, chain, obs, stop_on_split)
 
 

@@ -32,6 +32,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers import TimeLimit
 
+from cqi.core.actions import ActionSet
 from cqi.core.checks import check_int, check_real
 from cqi.core.processes import process_pool, sigint_blocked, stop_pool
 from cqi.core.seeding import JUDGE_EXPLORE, stream
@@ -116,6 +117,7 @@ class Judge:
         max_steps: int | None = None,
         engine: str = "auto",
         workers: int | None = None,
+        action_set: ActionSet | None = None,
     ) -> None:
         if engine not in ENGINES:
             raise ValueError(f"engine must be one of {', '.join(map(repr, ENGINES))}, got {engine!r}")
@@ -133,12 +135,21 @@ class Judge:
         self.us = (
             stream(explore_seed, JUDGE_EXPLORE).random((n, self.max_steps)) if self.epsilon > 0 else np.zeros((1, 1))
         )
-        self.n_actions = int(env.action_space.n)
+        self.action_set = action_set
+        if action_set is not None:
+            problem = action_set.fits(env.action_space)
+            if problem:
+                raise ValueError(f"the judge's action set cannot act in this environment: {problem}")
+            self.n_actions = action_set.n
+        elif isinstance(env.action_space, gym.spaces.Discrete):
+            self.n_actions = int(env.action_space.n)
+        else:
+            raise ValueError(f"judging in the action space {env.action_space} needs the trees' action_set")
         self.engine = "python"
         self._pool: cf.ProcessPoolExecutor | None = None
         self._remakeable = remakeable(env)
         if engine != "python":
-            starts = compiled_starts(env, self.seeds)
+            starts = compiled_starts(env, self.seeds, action_set)
             if isinstance(starts, str):
                 if engine == "compiled":
                     raise ValueError(f"engine='compiled' cannot judge on this environment: {starts}")
@@ -162,6 +173,8 @@ class Judge:
         for tree in trees:
             if isinstance(tree, TreePolicy):
                 check_env(tree, self.env)
+                if tree.action_set != self.action_set:
+                    raise ValueError("a judge judges trees of one action set: give Judge(..., action_set=...)")
         packed = pack(trees)
         if self.engine == "compiled":
             return self._judge_compiled(packed, n)
@@ -191,7 +204,7 @@ class Judge:
     def _task(self, packed: Packed) -> tuple:
         trees = tuple(a.tolist() for a in (packed.feature, packed.threshold, packed.children_left,
                                            packed.children_right, packed.action, packed.roots))  # fmt: skip
-        return trees, self.n_actions, self.seeds, self.epsilon, self.max_steps
+        return trees, self.n_actions, self.seeds, self.epsilon, self.max_steps, self.action_set
 
     def _judge_compiled(self, packed: Packed, n: int) -> Verdict:
         import numba
@@ -278,13 +291,15 @@ def remakeable(env: gym.Env) -> bool:
     return getattr(env, "spec", None) is not None and getattr(layer, "render_mode", None) is None
 
 
-def compiled_starts(env: gym.Env, seeds: list[int]) -> tuple[Any, np.ndarray, np.ndarray] | str:
+def compiled_starts(
+    env: gym.Env, seeds: list[int], actions: ActionSet | None
+) -> tuple[Any, np.ndarray, np.ndarray] | str:
     """The compiled dynamics' chain and, per seed, the state and observation ``env.reset(seed)``
     gives; or why the environment cannot be judged compiled."""
     states, observations, chain = [], [], None
     for seed in seeds:
         obs, _ = env.reset(seed=seed)
-        chain, why = find_chain(env)
+        chain, why = find_chain(env, actions)
         if chain is None:
             return why
         states.append(chain.dynamics.state.copy())
@@ -303,7 +318,8 @@ def run_episodes(
     """``(return, length, success)`` of each (tree, episode) job, stepping ``env`` from Python
     (the same rules as the compiled ``judge_episodes``); with ``seen``, the observations met are
     appended to it until it holds ``limit``."""
-    (feature, threshold, left, right, action, roots), n_actions, seeds, epsilon, max_steps = task
+    (feature, threshold, left, right, action, roots), n_actions, seeds, epsilon, max_steps, actions = task
+    rows = None if actions is None else [actions.action(i) for i in range(actions.n)]
     out = []
     for t, e in jobs:
         obs, _ = env.reset(seed=seeds[e])
@@ -324,7 +340,7 @@ def run_episodes(
             if u_row is not None:
                 explored = explore_action(epsilon, u_row[steps], n_actions)
                 a = explored if explored >= 0 else a
-            obs, reward, terminated, truncated, info = env.step(int(a))
+            obs, reward, terminated, truncated, info = env.step(int(a) if rows is None else rows[a].copy())
             total += float(reward)
             steps += 1
             if terminated or truncated:

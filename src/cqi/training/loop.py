@@ -27,6 +27,7 @@ from cqi.training.records import EpisodeStats
 from cqi.training.schedules import PAPER_SCHEDULE, as_schedule, epsilons
 
 if TYPE_CHECKING:
+    from cqi.core.actions import ActionSet
     from cqi.learners.base import TreeLearner
     from cqi.policy.tree_policy import TreePolicy
     from cqi.training.schedules import Schedule
@@ -35,13 +36,20 @@ CHUNK_STEPS = 32_768
 
 
 def check_env(owner: TreeLearner | TreePolicy, env: gym.Env) -> None:
-    """The environment's spaces must match the learner's or the policy's features and actions."""
+    """The environment's spaces must match the learner's or the policy's features and actions
+    (a Box action space: the owner's action set must fit it)."""
     kind = "policy" if hasattr(owner, "to_dict") else "learner"
     obs_space, act_space = env.observation_space, env.action_space
     if not isinstance(obs_space, gym.spaces.Box) or obs_space.shape != (owner.n_features,):
         raise ValueError(
             f"the environment's observation space {obs_space} does not match the {kind}'s ({owner.n_features} features)"
         )
+    actions = getattr(owner, "action_set", None)
+    if actions is not None:
+        problem = actions.fits(act_space)
+        if problem:
+            raise ValueError(f"the environment's action space {act_space} does not match the {kind}'s: {problem}")
+        return
     if not isinstance(act_space, gym.spaces.Discrete) or int(act_space.n) != owner.n_actions:
         raise ValueError(
             f"the environment's action space {act_space} does not match the {kind}'s ({owner.n_actions} actions)"
@@ -83,7 +91,7 @@ class GenericLoop:
     def _run(self, eps: list[float], us: list[float], on_split: Any) -> EpisodeStats:
         agent = self.agent
         fb, ib = agent._fb, agent._ib
-        step, reset = self.env.step, self.env.reset
+        step, reset = env_stepper(self.env, agent.action_set), self.env.reset
         observe_and_act, observe_remembered = kernels.observe_and_act, kernels.observe_remembered
         act_and_remember = kernels.act_and_remember
         split_flag = kernels.SPLIT_FLAG
@@ -153,6 +161,19 @@ class GenericLoop:
 
     def finish(self) -> None:
         """Nothing to write back: the environment stepped itself."""
+
+
+def env_stepper(env: gym.Env, actions: ActionSet | None) -> Any:
+    """``env.step`` taking an action index: itself in a Discrete action space, else stepping with
+    the index's values from ``actions`` (a new array each step, which the environment may keep)."""
+    if actions is None:
+        return env.step
+    rows, step = [actions.action(i) for i in range(actions.n)], env.step
+
+    def step_values(action: int) -> Any:
+        return step(rows[action].copy())
+
+    return step_values
 
 
 def make_loop(agent: TreeLearner, env: gym.Env, obs: np.ndarray, stop_on_split: bool = True) -> Any:
