@@ -90,7 +90,7 @@ def test_distill_finds_the_rule_inside_a_padded_tree():
 def test_q_gap_weights_are_the_leaf_margin():
     teacher = cqi.TreePolicy([0, -1, -1], [0.5, 0, 0], [1, -1, -1], [2, -1, -1], [[0, 0], [3.0, 1.0], [0.0, 0.5]])
     w = q_gap(teacher, np.array([[0.1], [0.9]]))
-    assert w.tolist() == pytest.approx([2.0, 0.5])
+    assert w.tolist() == pytest.approx([2.0 / 1.25, 0.5 / 1.25])  # the margins 2 and 0.5, scaled to mean 1
 
 
 def agent_with(policy: cqi.TreePolicy, steps: int) -> SimpleNamespace:

@@ -51,3 +51,28 @@ def random_tree(env_id: str, integer) -> cqi.TreePolicy:
     return cqi.TreePolicy(
         feature, threshold, left, right, np.zeros((n, n_actions)), action=action, n_features=n_features
     )
+
+
+def oblique_rule(obs) -> int:
+    """CartPole: push right iff angle + 0.5 x angular velocity > 0 (scores 500)."""
+    return 1 if obs[2] + 0.5 * obs[3] > 0 else 0
+
+
+def out_of_range_rule(obs) -> int:
+    """A teacher that gives an action CartPole does not have."""
+    return 2
+
+
+def broken_rule(obs) -> int:
+    raise RuntimeError("the controller lost its calibration")
+
+
+class PredictRule:
+    """The oblique rule behind Stable-Baselines3's predict, with the teacher's Q values."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        return oblique_rule(obs), state
+
+    def q_values(self, obs):
+        margin = float(obs[2] + 0.5 * obs[3])
+        return [-margin, margin]

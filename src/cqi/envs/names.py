@@ -27,6 +27,12 @@ KNOWN: dict[tuple[str, str], tuple[tuple[str, ...], tuple[str, ...]]] = {
         ("cos_theta1", "sin_theta1", "cos_theta2", "sin_theta2", "theta1_velocity", "theta2_velocity"),
         ("torque_neg", "torque_zero", "torque_pos"),
     ),
+    # Box action spaces: the leaves' actions are named by their values (cqi.core.actions).
+    ("gymnasium.envs.classic_control.pendulum", "PendulumEnv"): (("cos_theta", "sin_theta", "angular_velocity"), ()),
+    ("gymnasium.envs.classic_control.continuous_mountain_car", "Continuous_MountainCarEnv"): (
+        ("position", "velocity"),
+        (),
+    ),
     ("gymnasium.envs.box2d.lunar_lander", "LunarLander"): (
         ("x", "y", "x_velocity", "y_velocity", "angle", "angular_velocity", "left_leg_contact", "right_leg_contact"),
         ("noop", "fire_left", "fire_main", "fire_right"),

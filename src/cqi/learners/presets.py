@@ -250,12 +250,17 @@ def probe(env: gym.Env, steps: int, seed: int) -> tuple[np.ndarray, list[int]]:
     that ended; seeded from ``seed`` (its own purpose, :mod:`cqi.core.seeding`)."""
     rng = stream(seed, DERIVE_PROBE)
     env.reset(seed=int(rng.integers(0, 2**31 - 1)))
-    n = int(env.action_space.n)
+    space = env.action_space
+    if isinstance(space, gym.spaces.Box):  # uniform over the box, in the space's dtype
+        draws = rng.uniform(space.low, space.high, size=(steps, *space.shape)).astype(space.dtype)
+        actions: Any = list(draws)
+    else:
+        actions = rng.integers(0, int(space.n), size=steps).tolist()
     rewards = np.empty(steps)
     lengths: list[int] = []
     length = 0
-    for i, a in enumerate(rng.integers(0, n, size=steps)):
-        _, r, terminated, truncated, _ = env.step(int(a))
+    for i, a in enumerate(actions):
+        _, r, terminated, truncated, _ = env.step(a)
         rewards[i] = float(r)
         length += 1
         if terminated or truncated:
@@ -270,8 +275,12 @@ def derived_preset(env_id: str, algo: str = "cqi", *, seed: int = 0, env_kwargs:
     environment seeded by ``seed``: 0 for ``cqi train`` and :func:`preset_for`, whatever the
     run's seed, so the settings depend on the environment alone and every seed of a multi-seed
     run gets the same ones."""
+    from cqi.learners.base import ActionOptions, check_spaces
+
     env = gym.make(env_id, **(env_kwargs or {}))
     try:
+        check_spaces(env.observation_space, env.action_space)  # before any work: one clear error
+        ActionOptions().action_set(env.action_space)  # (a Box with infinite bounds has no default actions)
         rewards, lengths = probe(env, PROBE_STEPS, seed)
         h = horizon(env, lengths)
     finally:

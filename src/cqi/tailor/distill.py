@@ -247,13 +247,18 @@ def state_weights(teacher: Teacher, X: np.ndarray, weights: str) -> np.ndarray:
 
 def gap_weights(q: np.ndarray, weights: str) -> np.ndarray:
     """``"viper"``: each row's largest Q minus its smallest; ``"q_gap"``: its best minus its second
-    best. A small floor keeps every state in the fit."""
+    best. A small floor (a millionth of the largest) keeps every state in the fit; when no state's
+    actions differ at all, every state weighs the same."""
     q = np.sort(q, axis=1)
     if weights == "viper":
         gap = q[:, -1] - q[:, 0]
     else:
         gap = q[:, -1] - (q[:, -2] if q.shape[1] > 1 else q[:, -1])
-    return np.maximum(gap, 1e-6 * max(float(gap.max(initial=0.0)), 1e-12))
+    largest = float(gap.max(initial=0.0))
+    if not largest > 0:
+        return np.ones(len(gap))
+    w = np.maximum(gap, 1e-6 * largest)
+    return w / w.mean()  # mean 1: the fit's "no gain" tolerance means the same whatever the Q scale
 
 
 def q_gap(teacher: TreePolicy, X: np.ndarray) -> np.ndarray:

@@ -80,4 +80,6 @@ def sb3_teacher(model: Any, env: gym.Env, action_set: Any = None) -> Teacher:
             with torch.no_grad():
                 return model.q_net(obs).cpu().numpy().astype(np.float64)
 
-    return Teacher(act, env, type(model).__name__, batch_act=act, q_values=q_values, action_set=action_set)
+    return Teacher(
+        act, env, type(model).__name__, batch_act=act, q_values=q_values, batch_q=True, action_set=action_set
+    )

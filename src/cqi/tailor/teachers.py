@@ -48,6 +48,7 @@ class Teacher:
         *,
         batch_act: Callable[[np.ndarray], Any] | None = None,
         q_values: Callable[[np.ndarray], Any] | None = None,
+        batch_q: bool = False,
         action_set: ActionSet | None = None,
     ) -> None:
         space = env.action_space
@@ -62,7 +63,7 @@ class Teacher:
                 f"distillation needs a Discrete action space starting at 0, or a Box, got {space} "
                 "(wrap the environment in a gymnasium.ActionWrapper)"
             )
-        self._act, self._batch_act, self._q = act, batch_act, q_values
+        self._act, self._batch_act, self._q, self._batch_q = act, batch_act, q_values, batch_q
         self.name = name
         self.space = space
         self.action_set = action_set if isinstance(space, gym.spaces.Box) else None
@@ -87,10 +88,10 @@ class Teacher:
     def q_values(self, X: np.ndarray) -> np.ndarray:
         """The teacher's Q value of every action in the states ``X``, shape (n, actions)."""
         assert self._q is not None
-        q = np.asarray(self._call(self._q, X), dtype=np.float64)
-        if q.shape != (len(X), self.n_actions):
-            rows = [np.asarray(self._call(self._q, x), dtype=np.float64).reshape(-1) for x in X]
-            q = np.array(rows)
+        if self._batch_q:
+            q = np.asarray(self._call(self._q, X), dtype=np.float64)
+        else:  # state by state: an object's q_values may be written for one observation
+            q = np.array([np.asarray(self._call(self._q, x), dtype=np.float64).reshape(-1) for x in X])
         if q.shape != (len(X), self.n_actions) or not np.isfinite(q).all():
             raise ValueError(
                 f"the teacher {self.name}'s q_values must give {self.n_actions} finite values per state, got shape "
@@ -200,7 +201,7 @@ def tree_teacher(policy: TreePolicy, env: gym.Env, action_set: ActionSet | None 
 
     same = action_set is None or action_set == policy.action_set
     return Teacher(lambda x: policy.predict(np.asarray(x, dtype=np.float64))[0], env, "TreePolicy",
-                   batch_act=batch, q_values=q if same else None, action_set=action_set)  # fmt: skip
+                   batch_act=batch, q_values=q if same else None, batch_q=True, action_set=action_set)  # fmt: skip
 
 
 def named_teacher(name: str, env: gym.Env) -> Any:
