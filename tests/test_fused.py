@@ -19,11 +19,18 @@ HYPER = {
 }
 
 
+# MountainCarContinuous' rewards only tell the actions apart by their cost (-0.1 a^2) until the flag
+# is reached, so every leaf's best action is the same and the policy gain stays 0: the paper's gain
+# (against the action just taken) and a small threshold let CQI split there.
+SMALL_REWARDS = {"MountainCarContinuous-v0": dict(split_threshold_max=1e-6, split_gain="paper")}
+
+
 def train(env_id, learner, wrap, listen, steps, kwargs):
     env = gym.make(env_id, **kwargs)
     if wrap:  # a wrapper the engine does not know: the generic loop runs
         env = gym.wrappers.TransformReward(env, lambda r: r)
-    agent = learner(env.observation_space, env.action_space, seed=5, **HYPER[learner])
+    hyper = {**HYPER[learner], **(SMALL_REWARDS.get(env_id, {}) if learner is cqi.CQI else {})}
+    agent = learner(env.observation_space, env.action_space, seed=5, **hyper)
     assert isinstance(make_loop(agent, env, env.reset(seed=0)[0]), GenericLoop if wrap else FusedLoop)
     snaps, log = cqi.SplitSnapshots(), cqi.EpisodeLog()
     agent.learn(env, steps, callback=[snaps, log] if listen else [log])
@@ -33,7 +40,13 @@ def train(env_id, learner, wrap, listen, steps, kwargs):
 @pytest.mark.parametrize("learner", [cqi.CQI, cqi.Pyeatt])
 @pytest.mark.parametrize(
     ("env_id", "steps", "kwargs"),
-    [("CartPole-v1", 30_000, {}), ("MountainCar-v0", 20_000, {}), ("Acrobot-v1", 12_000, {"max_episode_steps": 300})],
+    [
+        ("CartPole-v1", 30_000, {}),
+        ("MountainCar-v0", 20_000, {}),
+        ("Acrobot-v1", 12_000, {"max_episode_steps": 300}),
+        ("Pendulum-v1", 20_000, {}),  # Box actions: the leaves choose among an action set
+        ("MountainCarContinuous-v0", 20_000, {}),
+    ],
 )
 @pytest.mark.parametrize("listen", [True, False], ids=["snapshots", "no-split-listener"])
 def test_fused_equals_generic(monkeypatch, env_id, steps, kwargs, learner, listen):
@@ -52,7 +65,8 @@ def test_fused_equals_generic(monkeypatch, env_id, steps, kwargs, learner, liste
     # the environments are left alike: the next Python step gives the same
     assert np.array_equal(np.asarray(env_f.unwrapped.state), np.asarray(env_g.unwrapped.state))
     assert env_f.get_wrapper_attr("_elapsed_steps") == env_g.get_wrapper_attr("_elapsed_steps")
-    assert np.array_equal(env_f.step(0)[0], env_g.step(0)[0])
+    probe = 0 if fused.action_set is None else fused.action_set.action(0)
+    assert np.array_equal(env_f.step(probe)[0], env_g.step(probe)[0])
     e_fused = cqi.evaluate(fused, gym.make(env_id, **kwargs), steps=5_000, seed=2)
     e_generic = cqi.evaluate(
         fused, gym.wrappers.TransformReward(gym.make(env_id, **kwargs), lambda r: r), steps=5_000, seed=2
