@@ -344,8 +344,9 @@ def train_restart(
         run = Run(procedure, env, make, params, seed, max_episode_steps, callback, False)
         judge = run.new_judge()
         learner = run.train_one(k, [c for c in (judge, callback) if c is not None])
-    if judge is not None:
+    if judge is not None:  # what the parent takes in: the checks and the best trees, not the environment
         judge.env = None
+        judge._seen.clear()
     return learner, judge, callback
 
 
@@ -367,12 +368,15 @@ def train(
     env_kwargs: dict[str, Any] | None = None,
     callback: Any = None,
     progress_bar: bool = False,
+    workers: int | None = None,
+    ray: str | None = None,
     **settings: Any,
 ) -> Outcome:
     """What ``cqi train --env env_id`` does, from Python: the settings of ``preset`` (default:
     the environment's own, else derived from it; see :mod:`cqi.learners.presets`), ``settings``
     over them (a :class:`Procedure` field such as ``steps`` or ``restarts``, or a learner
-    hyperparameter), and training by that procedure. ``outcome.policy`` is the result."""
+    hyperparameter), and training by that procedure (``workers`` and ``ray``: where restarts
+    train, see :func:`run_procedure`). ``outcome.policy`` is the result."""
     seed = resolve_seed(seed)
     chosen = preset_for(env_id, algo, preset, env_kwargs=env_kwargs)
     run_names = {f.name for f in dataclasses.fields(Procedure)} - {"algo"}
@@ -381,7 +385,7 @@ def train(
     procedure = Procedure(**{**chosen.run_settings(run.get("steps")), **run})
     outcome = run_procedure(
         procedure, EnvChoice(env_id, dict(env_kwargs or {})), params, seed=seed, callback=callback,
-        progress_bar=progress_bar,
+        progress_bar=progress_bar, workers=workers, ray=ray,
     )  # fmt: skip
     outcome.preset = chosen
     return outcome

@@ -53,7 +53,8 @@ from cqi.training.loop import check_env
 
 MOVES = ("prune", "actions", "tests", "thresholds", "split", "regrow")
 QUANTILES = 12  # thresholds tried per feature at a node, at quantiles of the states there
-MAX_CANDIDATES = 4_000  # the most two-level growths one split judges, drawn at random
+MAX_SPLITS = 3_000  # the most one-level splits one split move judges (drawn at random when there are more)
+MAX_GROWTHS = 2_000  # the most two-level growths one split move judges, likewise
 RACE_EPISODES = 40  # from this many search episodes on, candidates are raced (see Search.search_returns)
 
 
@@ -294,7 +295,7 @@ class Search:
                     if feature != s.feature or t != s.threshold:
                         new = Branch(feature, float(t), s.left, s.right)
                         candidates.append((shapes.replaced(self.shape, p, new), f"node {fmt(p)}: x{feature} < {t:.4g}"))
-        return self.offer("tests", candidates)
+        return self.offer("tests", self.at_most(candidates, MAX_SPLITS))
 
     def split(self) -> bool:
         """A leaf split by the test and actions with the most return, or grown two levels at once."""
@@ -304,7 +305,8 @@ class Search:
         """The current tree with one of its leaves under ``at`` split in two, or grown two levels
         at once (a test whose one side keeps the leaf's action and whose other side is split
         again: a conjunction that one split at a time cannot find when neither split alone pays;
-        at most :data:`MAX_CANDIDATES` of those, drawn at random), within ``max_nodes``."""
+        within ``max_nodes``; at most :data:`MAX_SPLITS` and :data:`MAX_GROWTHS` of them, drawn at
+        random when there are more (a big tree with many actions has tens of thousands)."""
         n = shapes.size(self.shape)
         f = shapes.flat(self.shape)
         rows = shapes.reaching(f, self.states())
@@ -333,10 +335,14 @@ class Search:
                                 new = Branch(g1, float(t1), *kids)
                                 where = f"leaf {fmt(p)} grown: x{g1} < {t1:.4g}, then x{g2} < {t2:.4g} ({a} | {b})"
                                 doubles.append((shapes.replaced(self.shape, p, new), where))
-        if len(doubles) > MAX_CANDIDATES:
-            keep = np.sort(self.rng.choice(len(doubles), MAX_CANDIDATES, replace=False))
-            doubles = [doubles[k] for k in keep]
-        return singles + doubles
+        return self.at_most(singles, MAX_SPLITS) + self.at_most(doubles, MAX_GROWTHS)
+
+    def at_most(self, candidates: list[tuple[Shape, str]], n: int) -> list[tuple[Shape, str]]:
+        """``candidates``, or ``n`` of them drawn at random (in their order) when there are more."""
+        if len(candidates) <= n:
+            return candidates
+        keep = np.sort(self.rng.choice(len(candidates), n, replace=False))
+        return [candidates[k] for k in keep]
 
     def action_pairs(self, action: int) -> list[tuple[int, int]]:
         """The actions two new leaves may take: every different pair (for many actions, those that

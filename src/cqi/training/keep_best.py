@@ -49,15 +49,28 @@ class KeepBest(Callback):
         self.history_lengths: list[int] = []  # checks per learn() call watched (per restart)
         self._last = -(10**18)
         self._checked_last = False
+        self._seen: dict[bytes, Any] = {}  # evaluations by what the judged tree does
 
     def judge(self, policy: TreePolicy) -> float:
         """``policy``'s mean reward on this judge's episodes (-inf when none ended)."""
-        reward = evaluate(policy, self.env, steps=self.steps, epsilon=self.epsilon, seed=self.seed).mean_episode_reward
+        reward = self.evaluation(policy).mean_episode_reward
         return -np.inf if reward != reward else reward
+
+    def evaluation(self, policy: TreePolicy) -> Any:
+        """``policy``'s evaluation on this judge's episodes, remembered by what the policy does:
+        a tree that acts as one judged before (the same tests and leaf actions; learning often
+        changes only Q values between checks) is not run again."""
+        key = b"".join(
+            np.ascontiguousarray(a).tobytes()
+            for a in (policy.feature, policy.threshold, policy.children_left, policy.children_right, policy.action)
+        )
+        if key not in self._seen:
+            self._seen[key] = evaluate(policy, self.env, steps=self.steps, epsilon=self.epsilon, seed=self.seed)
+        return self._seen[key]
 
     def check(self, agent: TreeLearner) -> None:
         policy = agent.policy.simplify()
-        result = evaluate(policy, self.env, steps=self.steps, epsilon=self.epsilon, seed=self.seed)
+        result = self.evaluation(policy)
         reward = result.mean_episode_reward
         reward = -np.inf if reward != reward else reward  # no episode ended: the worst
         self.history.append((agent.num_timesteps, reward, policy.n_nodes))
