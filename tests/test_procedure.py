@@ -173,3 +173,21 @@ def test_a_callback_that_cannot_be_copied_keeps_the_restarts_together():
     p = Procedure(steps=5_000, epsilon_duration=1_000, restarts=2, select_steps=1_000)
     run_procedure(p, EnvChoice(ENV), PARAMS, seed=1, workers=2, callback=Watcher())
     assert seen == [1, restart_seed(1, 1)]  # it watched both restarts itself, in this process
+
+
+def test_a_script_without_a_main_guard_can_start_workers(tmp_path):
+    """Spawned workers import the parent's script to find what they are sent; cqi's workers run
+    cqi's own functions, so a script calling it at top level (no ``if __name__ == "__main__":``)
+    is hidden from them and does not run again in each (Python would refuse to start them)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "import operator\n"
+        "from cqi.core.processes import run_jobs\n"
+        "print(run_jobs(operator.add, [(1, 2), (3, 4), (5, 6)], workers=2))\n"
+    )
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip() == "[3, 7, 11]" and "bootstrapping" not in done.stderr

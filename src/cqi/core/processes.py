@@ -11,6 +11,7 @@ import concurrent.futures as cf
 import contextlib
 import multiprocessing
 import signal
+import sys
 import threading
 from collections.abc import Callable, Iterator
 from typing import Any
@@ -84,6 +85,37 @@ def stop_pool(pool: cf.ProcessPoolExecutor) -> None:
         pool.shutdown(wait=True)
 
 
+@contextlib.contextmanager
+def without_main(payload: Any) -> Iterator[None]:
+    """Start spawned processes inside this block without running the caller's script in them, when
+    ``payload`` (what the processes will be sent) refers to nothing defined there.
+
+    A spawned process imports the parent's ``__main__`` to find what it is sent; a script that
+    calls ``cqi.train`` at its top level, without ``if __name__ == "__main__":``, would then train
+    again in every worker (Python refuses, and the pool breaks). cqi's workers run cqi's own
+    functions: unless the payload pickles a reference to ``__main__`` (an environment class
+    defined in the script, say), the script is hidden from them while they start."""
+    import pickle
+
+    main = sys.modules.get("__main__")
+    try:
+        needs_main = b"__main__" in pickle.dumps(payload)
+    except Exception:  # not picklable here: the pool will say so itself
+        needs_main = True
+    if main is None or needs_main:
+        yield
+        return
+    saved = {k: main.__dict__[k] for k in ("__file__", "__spec__") if k in main.__dict__}
+    main.__dict__.pop("__file__", None)
+    main.__spec__ = None
+    try:
+        yield
+    finally:
+        main.__dict__.update(saved)
+        if "__spec__" not in saved:
+            del main.__spec__
+
+
 def process_pool(
     workers: int, initializer: Callable[..., None] | None = None, initargs: tuple = ()
 ) -> cf.ProcessPoolExecutor:
@@ -113,7 +145,7 @@ def run_jobs(fn: Callable[..., Any], jobs: list[tuple], workers: int, ray: str |
         return [fn(*job) for job in jobs]
     pool = process_pool(min(workers, len(jobs)))
     try:
-        with sigint_blocked():  # the workers start at the first submit
+        with sigint_blocked(), without_main((fn, jobs)):  # the workers start at the first submits
             futures = [pool.submit(fn, *job) for job in jobs]
         results = [f.result() for f in futures]
     except BaseException:

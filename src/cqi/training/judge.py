@@ -34,7 +34,7 @@ from gymnasium.wrappers import TimeLimit
 
 from cqi.core.actions import ActionSet
 from cqi.core.checks import check_int, check_real
-from cqi.core.processes import process_pool, sigint_blocked, stop_pool
+from cqi.core.processes import process_pool, sigint_blocked, stop_pool, without_main
 from cqi.core.seeding import JUDGE_EXPLORE, stream
 from cqi.core.tree import explore_action
 from cqi.policy.tree_policy import TreePolicy
@@ -244,7 +244,7 @@ class Judge:
         blocks = np.array_split(np.arange(len(jobs)), min(len(jobs), 4 * self.workers))
         pool = self._pool
         try:
-            with sigint_blocked():  # the workers start at the first submit
+            with sigint_blocked(), without_main((task, self.env.spec)):  # the workers start at the first submits
                 futures = [pool.submit(_worker_episodes, task, [jobs[i] for i in b]) for b in blocks]
             rows = [row for f in futures for row in f.result()]
         except BaseException:
