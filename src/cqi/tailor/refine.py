@@ -153,7 +153,7 @@ class Search:
         self.shape: Shape = Leaf(0, (0.0,) * n_actions)
         self.s = self.v = -math.inf
         self._states: tuple[Shape, np.ndarray] | None = None
-        self._first: tuple[Shape, float, float] | None = None
+        self._first: tuple[Shape, np.ndarray] | None = None
 
     # -- judging ------------------------------------------------------------------------------
     def spend(self, n: int) -> None:
@@ -164,10 +164,12 @@ class Search:
             self.progress(n)
 
     def search_returns(self, candidates: list[Shape]) -> np.ndarray:
-        """Each candidate's mean search return, raced: a candidate clearly worse than the current tree
-        on the first quarter of the search episodes (by more than two standard errors of the
-        current tree's returns there) is not run on the rest, and scores its quarter's mean minus
-        1e12 (below every full score, ordered among the dropped)."""
+        """Each candidate's mean search return, raced: a candidate clearly worse than the current
+        tree on the first quarter of the search episodes (its returns there minus the current
+        tree's, episode by episode, average below zero by more than two standard errors) is not
+        run on the rest, and scores its quarter's mean minus 1e12 (below every full score,
+        ordered among the dropped). Paired on the same episodes, the test is sharp even where
+        returns vary much from one start to the next."""
         out = np.empty(len(candidates))
         n = self.search.n_episodes
         first = n // 4 if n >= RACE_EPISODES else n
@@ -175,9 +177,12 @@ class Search:
         for i in range(0, len(candidates), batch):
             flats = [shapes.flat(c) for c in candidates[i : i + batch]]
             self.spend(len(flats))
-            scores = self.search.means(flats, first)
+            returns = self.search.judge(flats, first).returns
+            scores = returns.mean(axis=1)
             if first < n:
-                ahead = np.flatnonzero(scores >= self.s_first - self.slack)
+                gap = returns - self.returns_first()
+                bound = gap.mean(axis=1) + 2.0 * gap.std(axis=1) / math.sqrt(first)
+                ahead = np.flatnonzero(bound >= 0.0)
                 scores -= 1e12
                 if len(ahead):
                     scores[ahead] = self.search.means([flats[k] for k in ahead])
@@ -190,24 +195,13 @@ class Search:
         self.v = float(self.validation.means([shapes.flat(shape)])[0])
         self._states = None
 
-    @property
-    def s_first(self) -> float:
-        """The current tree's mean return on the first quarter of the search episodes (racing)."""
-        return self._race()[0]
-
-    @property
-    def slack(self) -> float:
-        """How much worse than the current tree a raced candidate may do on the first quarter."""
-        return self._race()[1]
-
-    def _race(self) -> tuple[float, float]:
+    def returns_first(self) -> np.ndarray:
+        """The current tree's returns on the first quarter of the search episodes (racing)."""
         if self._first is None or self._first[0] != self.shape:
             n = self.search.n_episodes
             first = n // 4 if n >= RACE_EPISODES else n
-            returns = self.search.judge([shapes.flat(self.shape)], first).returns[0]
-            slack = 2.0 * float(np.std(returns)) / math.sqrt(first)
-            self._first = (self.shape, float(returns.mean()), slack)
-        return self._first[1], self._first[2]
+            self._first = (self.shape, self.search.judge([shapes.flat(self.shape)], first).returns[0])
+        return self._first[1]
 
     def states(self) -> np.ndarray:
         """The states the current tree meets on the search episodes."""
