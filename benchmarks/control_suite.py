@@ -1,8 +1,10 @@
-"""CQI beyond RobotNav: the control-task suite of the smaller-trees issue, in one run.
+"""CQI beyond RobotNav: the control suite, every target of the issues, in one run.
 
-Each row trains ``--seeds`` seeds (0, 1, ...) with ``cqi.train(env, preset=..., seed=s)`` (what
-``cqi train --env ENV --preset NAME --seed s`` does) and evaluates every final tree on seeds that
-no training used:
+Each row trains ``--seeds`` seeds (``--first-seed``, ...; default 0-9) with ``cqi.train(env,
+preset=..., seed=s)`` (what ``cqi train --env ENV --preset NAME --seed s`` does), or distils a
+teacher (``cqi.distill``, then ``cqi.refine``), and evaluates every final tree on seeds that no
+training used. The presets were chosen on other training seeds (each row says which: 100-104
+for the presets of the refinement issue), so seeds 0-9 are held out:
 
 - control tasks: greedy, ``--episodes`` whole episodes (default 100), each from its own reset
   seed ``10_000_000 + 1_000 * seed + i``, reward per episode;
@@ -47,7 +49,8 @@ EVAL_BASE = 10_000_000  # evaluation seeds start here; training seeds are 0..see
 
 @dataclass(frozen=True)
 class Row:
-    """One line of the table: an environment, the preset it starts from, settings over it."""
+    """One line of the table: an environment, the preset it starts from, settings over it (or a
+    teacher to distil, with the distillation's and refinement's settings)."""
 
     name: str
     env: str
@@ -58,10 +61,14 @@ class Row:
     target_success: float | None = None  # every seed's success rate at least this (RobotNav)
     robotnav: bool = False
     reference: bool = False  # a row to compare with (the paper's learner): no target
+    chosen_on: str = "0-9"  # the training seeds its settings were chosen on
+    teacher: str | None = None  # distil this teacher (cqi.distill's names) instead of training
+    refine: dict[str, Any] = field(default_factory=dict)  # cqi.refine's settings after distilling
 
     def key(self) -> str:
         """What the row runs: its settings and the preset's content (a changed preset reruns)."""
-        return row_key(self.name, self.env, self.preset, json.dumps(self.settings, sort_keys=True))
+        what = json.dumps([self.settings, self.teacher, self.refine], sort_keys=True)
+        return row_key(self.name, self.env, self.preset, what)
 
     def target_words(self) -> str:
         words = []
@@ -86,19 +93,58 @@ def row_key(name: str, env: str, preset: str | None, settings: str) -> str:
     return f"{name}:{hashlib.sha256(text.encode()).hexdigest()[:12]}"
 
 
+CHOSEN = "100-104"  # the training seeds the refinement issue's presets were chosen on
 ROWS = [
-    Row("CartPole-v1", "CartPole-v1", target_reward=475, target_nodes=15),
-    Row("Acrobot-v1", "Acrobot-v1", target_reward=-100, target_nodes=15),
-    Row("LunarLander-v3", "LunarLander-v3", target_reward=200, target_nodes=31),
+    Row("CartPole-v1", "CartPole-v1", target_reward=490, target_nodes=7, chosen_on=CHOSEN),
+    Row("Acrobot-v1", "Acrobot-v1", target_reward=-82, target_nodes=7, chosen_on=CHOSEN),
+    Row("MountainCar-v0", "MountainCar-v0", target_reward=-106, target_nodes=9, chosen_on=CHOSEN),
+    Row("LunarLander-v3", "LunarLander-v3", target_reward=125, target_nodes=31, chosen_on=CHOSEN),
+    Row("LunarLander-v3 from the heuristic", "LunarLander-v3", teacher="gymnasium:lunar_lander.heuristic",
+        settings=dict(max_leaves=16), refine=dict(max_nodes=31, max_trees=1_500, search_episodes=40,
+                                                  validation_episodes=40),
+        target_reward=200, target_nodes=31, chosen_on=CHOSEN),
+    Row("CartPole-v1 from the oblique rule", "CartPole-v1", teacher="the oblique rule",
+        settings=dict(max_leaves=4), target_reward=475, target_nodes=7, chosen_on="1"),
+    Row("Pendulum-v1", "Pendulum-v1", target_reward=-200, target_nodes=31, chosen_on="100-102"),
+    Row("MountainCarContinuous-v0", "MountainCarContinuous-v0", target_reward=94, target_nodes=15,
+        chosen_on="100-101"),
     Row("RobotNavA-v0 (paper)", "cqi/RobotNavA-v0", robotnav=True, reference=True),
     Row("RobotNavA-v0/small", "cqi/RobotNavA-v0", "cqi/RobotNavA-v0/small", target_reward=-18.6, target_nodes=7,
-        robotnav=True),
+        robotnav=True, chosen_on=CHOSEN),
     Row("RobotNav-v0 (paper)", "cqi/RobotNav-v0", robotnav=True, reference=True),
     Row("RobotNav-v0/noloop", "cqi/RobotNav-v0", "cqi/RobotNav-v0/noloop", target_success=0.9, robotnav=True),
     Row("CartPole-v1 derived", "CartPole-v1", "derived"),
     Row("Acrobot-v1 derived", "Acrobot-v1", "derived"),
-    Row("MountainCar-v0 derived", "MountainCar-v0", "derived"),
 ]  # fmt: skip
+
+# Published small trees on the same tasks (scores as their papers report them, at their sizes).
+ANCHORS = [
+    ("CartPole-v1", "Costa et al. 2024 (DAgger, then evolution)", 498.6, "5.7", "about 16 min a run",
+     "Costa, Lanzi, Loiacono et al., Evolutionary computation for interpretable RL"),
+    ("CartPole-v1", "VIPER, depth 3", 500.0, "15", "", "Bastani, Pu, Solar-Lezama 2018"),
+    ("Acrobot-v1", "VIPER, depth 2 (neural teacher)", -80.5, "7", "", "Bastani, Pu, Solar-Lezama 2018"),
+    ("MountainCar-v0", "Costa et al. 2024 (DAgger, then evolution)", -103.6, "8.5", "", "Costa et al."),
+    ("MountainCar-v0", "Custode and Iacca 2020", -99.3, "", "hours a seed", "Custode, Iacca 2020"),
+    ("LunarLander-v3", "Costa et al. 2024 (DAgger, then evolution)", 201.8, "44", "", "Costa et al."),
+    ("LunarLander-v3", "Kohler's zoo, axis-aligned (distilled from a network)", 125.5, "31 (16 leaves)", "",
+     "Kohler et al., interpretable tree zoo"),
+    ("LunarLander-v3", "Kohler's zoo, axis-aligned", 160.5, "63 (32 leaves)", "", "Kohler et al."),
+    ("LunarLander-v3", "Kohler's zoo, oblique", 203.4, "31 (16 leaves)", "", "Kohler et al."),
+    ("LunarLander-v3", "SYMPOL", -57.0, "55", "", "Marton et al. 2024"),
+    ("MountainCarContinuous-v0", "SYMPOL", 94.0, "23.4", "", "Marton et al. 2024"),
+    ("MountainCarContinuous-v0", "SA-DT", 97.0, "61", "", "as reported with SYMPOL"),
+    ("Pendulum-v1", "SYMPOL", -323.0, "56", "", "Marton et al. 2024"),
+    ("cqi/RobotNavA-v0", "the paper's reward-optimised CQI", -18.59, "20.2", "", "Roth et al. 2019, Table 1"),
+]  # fmt: skip
+
+
+def oblique_rule(obs: Any) -> int:
+    """CartPole: push right iff angle + 0.5 x angular velocity > 0 (it scores 500)."""
+    return 1 if obs[2] + 0.5 * obs[3] > 0 else 0
+
+
+TEACHERS = {"the oblique rule": oblique_rule}  # teachers defined here (others by cqi.distill's names)
+ONE_CORE = 0  # set by --one-core: restarts one after the other, numba on one thread
 
 
 def greedy_episodes(policy: Any, env_id: str, episodes: int, base: int) -> list[float]:
@@ -112,8 +158,16 @@ def greedy_episodes(policy: Any, env_id: str, episodes: int, base: int) -> list[
             obs, _ = env.reset(seed=base + i)
             total, done = 0.0, False
             while not done:
-                action = rng.integers(env.action_space.n) if policy is None else policy.predict(obs)[0]
-                obs, reward, terminated, truncated, _ = env.step(int(action))
+                if policy is None:
+                    action = (
+                        env.action_space.sample()
+                        if not hasattr(env.action_space, "n")
+                        else int(rng.integers(env.action_space.n))
+                    )
+                else:
+                    action = policy.predict(obs)[0]
+                    action = int(action) if hasattr(env.action_space, "n") else action
+                obs, reward, terminated, truncated, _ = env.step(action)
                 total += float(reward)
                 done = terminated or truncated
             rewards.append(total)
@@ -140,9 +194,16 @@ def run_one(row: Row, seed: int, episodes: int, out: str) -> dict[str, Any]:
     import cqi
 
     started = time.perf_counter()
-    outcome = cqi.train(row.env, preset=row.preset, seed=seed, **row.settings)
+    if row.teacher is not None:
+        env = gym.make(row.env)
+        policy = cqi.distill(TEACHERS.get(row.teacher, row.teacher), env, seed=seed, **row.settings).policy
+        if row.refine:
+            policy = cqi.refine(policy, env, seed=seed, **row.refine).policy
+        preset = f"teacher {row.teacher}"
+    else:
+        outcome = cqi.train(row.env, preset=row.preset, seed=seed, workers=ONE_CORE or None, **row.settings)
+        policy, preset = outcome.policy, outcome.preset.name if outcome.preset else None
     seconds = time.perf_counter() - started
-    policy = outcome.policy
     if row.robotnav:
         measured = robotnav_evaluation(policy, row.env, EVAL_BASE + seed)
     else:
@@ -154,14 +215,14 @@ def run_one(row: Row, seed: int, episodes: int, out: str) -> dict[str, Any]:
     cqi.save_policy(policy, path)
     return dict(
         key=row.key(), row=row.name, seed=seed, nodes=policy.n_nodes, seconds=round(seconds, 2),
-        preset=outcome.preset.name if outcome.preset else None, policy=str(path), **measured,
+        preset=preset, policy=str(path), **measured,
     )  # fmt: skip
 
 
-def random_reference(row: Row, seeds: int, episodes: int) -> float:
+def random_reference(row: Row, seeds: list[int], episodes: int) -> float:
     """The uniform-random policy's mean reward on the evaluation seeds of the first seeds."""
     values = []
-    for seed in range(min(seeds, 3)):
+    for seed in seeds[:3]:
         if row.robotnav:
             values.append(robotnav_evaluation(None, row.env, EVAL_BASE + seed)["reward"])
         else:
@@ -179,11 +240,11 @@ def load_done(path: Path) -> dict[tuple[str, int], dict[str, Any]]:
     return done
 
 
-def run_rows(rows: list[Row], seeds: int, episodes: int, workers: int, out: Path) -> dict[tuple[str, int], dict]:
+def run_rows(rows: list[Row], seeds: list[int], episodes: int, workers: int, out: Path) -> dict[tuple[str, int], dict]:
     """Every (row, seed) not already in ``out/runs.jsonl``, ``workers`` at a time."""
     log = out / "runs.jsonl"
     done = load_done(log)
-    todo = [(r, s) for r in rows for s in range(seeds) if (r.key(), s) not in done]
+    todo = [(r, s) for r in rows for s in seeds if (r.key(), s) not in done]
     print(f"{len(todo)} runs to do ({len(done)} already in {log})", flush=True)
 
     def record(rec: dict[str, Any]) -> None:
@@ -212,6 +273,7 @@ def summarize(row: Row, recs: list[dict[str, Any]], random: float) -> dict[str, 
         mean=statistics.fmean(rewards), std=statistics.pstdev(rewards), worst=min(rewards), best=max(rewards),
         nodes_mean=statistics.fmean(nodes), nodes_max=max(nodes), random=random,
         seconds_median=statistics.median(r["seconds"] for r in recs), target=row.target_words(),
+        chosen_on=row.chosen_on, reference=row.reference,
     )  # fmt: skip
     if row.robotnav:
         summary["success_mean"] = statistics.fmean(r["success"] for r in recs)
@@ -227,22 +289,36 @@ def summarize(row: Row, recs: list[dict[str, Any]], random: float) -> dict[str, 
     return summary
 
 
-def markdown(summaries: list[dict[str, Any]], seeds: int, episodes: int) -> str:
+def markdown(summaries: list[dict[str, Any]], seeds: list[int], episodes: int, one_core: bool) -> str:
+    where = "one core (restarts one after the other, numba on one thread)" if one_core else "the whole machine"
     lines = [
-        f"Per row: {seeds} training seeds; control tasks evaluated greedily over {episodes} episodes "
-        "on fresh seeds, RobotNav by the paper's evaluation (50,000 steps at epsilon 0.05).",
+        f"Per row: training seeds {seeds[0]}-{seeds[-1]}, none of them a seed the row's settings were chosen on "
+        f"(column 'chosen on'); control tasks evaluated greedily over {episodes} episodes on fresh seeds, RobotNav "
+        "by the paper's evaluation (50,000 steps at epsilon 0.05). Times: training (and refinement) per seed on "
+        f"{where}.",
         "",
-        "| task | preset | reward mean +/- std | worst seed | nodes mean (max) | success (worst) | random | "
-        "target | met | train s (median) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| task | preset | chosen on | reward mean +/- std | worst seed | nodes mean (max) | success (worst) | "
+        "random | target | met | train s (median) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for s in summaries:
         success = f"{s['success_mean']:.1%} ({s['success_worst']:.1%})" if "success_mean" in s else ""
         lines.append(
-            f"| {s['row']} | {s['preset']} | {s['mean']:.2f} +/- {s['std']:.2f} | {s['worst']:.2f} | "
-            f"{s['nodes_mean']:.1f} ({s['nodes_max']}) | {success} | {s['random']:.2f} | {s['target']} | "
-            f"{ {True: 'yes', False: 'no', None: ''}[s['met']] } | {s['seconds_median']:.0f} |"
+            f"| {s['row']} | {s['preset']} | {s['chosen_on']} | {s['mean']:.2f} +/- {s['std']:.2f} | "
+            f"{s['worst']:.2f} | {s['nodes_mean']:.1f} ({s['nodes_max']}) | {success} | {s['random']:.2f} | "
+            f"{s['target']} | { {True: 'yes', False: 'no', None: ''}[s['met']] } | {s['seconds_median']:.0f} |"
         )
+    lines += ["", "Published small trees on the same tasks beside ours (their numbers as their papers give them):", ""]
+    lines += ["| task | method | reward | nodes | time a run | source |", "|---|---|---|---|---|---|"]
+    for env in dict.fromkeys(a[0] for a in ANCHORS):
+        for task, method, reward, nodes, cost, source in (a for a in ANCHORS if a[0] == env):
+            lines.append(f"| {task} | {method} | {reward:g} | {nodes} | {cost} | {source} |")
+        for s in summaries:
+            if s["env"] == env and not s["reference"]:
+                lines.append(
+                    f"| {env} | **cqi: {s['row']}** | {s['mean']:.2f} (worst seed {s['worst']:.2f}) | "
+                    f"{s['nodes_mean']:.1f} | {s['seconds_median']:.0f} s | the table above |"
+                )
     return "\n".join(lines) + "\n"
 
 
@@ -319,7 +395,7 @@ def pareto(seeds: int, workers: int, out: Path) -> None:
     rows = [Row(f"paper {json.dumps(g, sort_keys=True)}", "cqi/RobotNavA-v0", None, g, robotnav=True)
             for g in PAPER_GRID]  # fmt: skip
     rows += [Row(f"new {json.dumps(g, sort_keys=True)}", "cqi/RobotNavA-v0", None, g, robotnav=True) for g in NEW_GRID]
-    done = run_rows(rows, seeds, 0, workers, out / "pareto")
+    done = run_rows(rows, list(range(seeds)), 0, workers, out / "pareto")
     import matplotlib
 
     matplotlib.use("Agg")
@@ -370,13 +446,23 @@ def pareto(seeds: int, workers: int, out: Path) -> None:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--rows", help="comma-separated row names (default: all)")
-    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--seeds", type=int, default=10, help="training seeds per row")
+    parser.add_argument("--first-seed", type=int, default=0, help="the first training seed (default 0: seeds 0-9)")
+    parser.add_argument(
+        "--one-core", action="store_true", help="time every run on one core: restarts in turn, numba on one thread"
+    )
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
     parser.add_argument("--out", type=Path, default=Path("docs/control_suite"))
     parser.add_argument("--pareto", action="store_true", help="also RobotNav's reward-against-nodes front")
     parser.add_argument("--pareto-seeds", type=int, default=3)
     args = parser.parse_args(argv)
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    if args.one_core:
+        global ONE_CORE
+        ONE_CORE = 1
+        os.environ["NUMBA_NUM_THREADS"] = "1"  # read when numba starts its threads (before any cqi import)
+        args.workers = 1
     rows = ROWS
     if args.rows:
         wanted = args.rows.split(",")
@@ -392,12 +478,12 @@ def main(argv: list[str] | None = None) -> int:
             print(f"skipping {skipped}: LunarLander needs pip install 'cqi[box2d]'", file=sys.stderr)
         rows = [r for r in rows if not r.env.startswith("LunarLander")]
     args.out.mkdir(parents=True, exist_ok=True)
-    done = run_rows(rows, args.seeds, args.episodes, args.workers, args.out)
+    done = run_rows(rows, seeds, args.episodes, args.workers, args.out)
     summaries = []
     for row in rows:
-        recs = sorted((v for (k, _), v in done.items() if k == row.key()), key=lambda r: r["seed"])[: args.seeds]
-        summaries.append(summarize(row, recs, random_reference(row, args.seeds, args.episodes)))
-    table = markdown(summaries, args.seeds, args.episodes)
+        recs = sorted((v for (k, s), v in done.items() if k == row.key() and s in seeds), key=lambda r: r["seed"])
+        summaries.append(summarize(row, recs, random_reference(row, seeds, args.episodes)))
+    table = markdown(summaries, seeds, args.episodes, args.one_core)
     print(table)
     (args.out / "results.md").write_text(table)
     (args.out / "results.json").write_text(

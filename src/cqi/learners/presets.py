@@ -23,9 +23,15 @@ rules stated below, instead of the paper's RobotNav constants:
   chosen by hand from 10-seed measurements on CartPole, Acrobot and MountainCar
   (``benchmarks/control_suite.py``), and are the same for every task;
 * **candidates from the data** (a memory of 128 states per leaf) and at most 63 nodes;
-* training ``max(1_000_000, 1_000 * H)`` steps, four times from different seeds (restarts),
-  exploration decaying over the first 10 % of each, and the best tree seen kept (judged after
-  every chunk of 32,768 steps on ``max(10_000, 20 * H)`` greedy steps of separate episodes).
+* training four times from different seeds (restarts), exploration decaying over the first 10 %
+  of each, the best tree seen kept (judged greedily after every chunk of 32,768 steps on
+  separate episodes), then refined by return within 15 nodes (:mod:`cqi.tailor.refine`). On an
+  environment with compiled dynamics: ``max(1_000_000, 1_000 * H)`` steps each, judged on
+  ``max(10_000, 100 * H)`` steps (about 100 episodes: fewer picked a worse tree in measurements
+  on CartPole and Acrobot, docs/control_suite), refined for up to 20,000 trees on 200 episodes.
+  On any other (every step in Python): ``max(300_000, 300 * H)`` steps each, the restarts in
+  parallel, judged on ``max(10_000, 20 * H)`` steps, refined for up to 300 trees on 30 episodes
+  (in a 200-step environment the best trees of 1M steps were mostly there by 300,000).
 """
 
 from __future__ import annotations
@@ -54,6 +60,7 @@ PROCEDURE_KEYS = (
 TOP_KEYS = ("env", "algo", "train_steps", "made_by", "measured", "params", "schedule", "procedure", "note")
 
 PROBE_STEPS = 2_000
+REFINE_NODES = 15  # the derived settings refine their tree by return within this many nodes
 THRESHOLD_SHARE = 0.01
 COST_SHARE = 1.5e-5
 PAPER_SCHEDULE = {"epsilon_start": 1.0, "epsilon_end": 0.05, "epsilon_fraction": 0.2}
@@ -99,6 +106,11 @@ class Preset:
         if self.source == DERIVED:
             how = f"{self.train_steps} steps x {self.procedure.get('restarts', 1)} restarts"
             how += ", the best tree kept" if self.procedure.get("keep_best") else ""
+            how += (
+                f", refined by return within {self.procedure['refine_nodes']} nodes"
+                if self.procedure.get("refine_nodes")
+                else ""
+            )
             return f"settings derived from {self.env} ({self.note}): {changed}; {how}"
         return f"preset {self.name!r} ({self.source}{'; ' + self.measured if self.measured else ''})"
 
@@ -276,13 +288,15 @@ def derived_preset(env_id: str, algo: str = "cqi", *, seed: int = 0, env_kwargs:
     run's seed, so the settings depend on the environment alone and every seed of a multi-seed
     run gets the same ones."""
     from cqi.learners.base import ActionOptions, check_spaces
+    from cqi.training.fused import fused_chain
 
     env = gym.make(env_id, **(env_kwargs or {}))
     try:
         check_spaces(env.observation_space, env.action_space)  # before any work: one clear error
-        ActionOptions().action_set(env.action_space)  # (a Box with infinite bounds has no default actions)
+        actions = ActionOptions().action_set(env.action_space)  # (a Box with infinite bounds has none)
         rewards, lengths = probe(env, PROBE_STEPS, seed)
         h = horizon(env, lengths)
+        compiled = fused_chain(env, actions) is not None
     finally:
         env.close()
     looks = min(h, 100)  # steps the discount looks ahead, 1 / (1 - gamma)
@@ -290,8 +304,15 @@ def derived_preset(env_id: str, algo: str = "cqi", *, seed: int = 0, env_kwargs:
     scale = float(np.mean(np.abs(rewards))) or 1.0
     value_scale = scale * looks
     note = f"horizon {h}, mean |reward| {scale:.3g} over {PROBE_STEPS} random steps"
-    steps = max(1_000_000, 1_000 * h)
-    procedure = dict(restarts=4, keep_best=True, select_steps=max(10_000, 20 * h))
+    if compiled:  # training and judging cost tens of nanoseconds a step: judge on 100 episodes, refine long
+        steps = max(1_000_000, 1_000 * h)
+        procedure = dict(restarts=4, keep_best=True, select_steps=max(10_000, 100 * h), refine_nodes=REFINE_NODES)
+    else:  # every step is Python's: fewer steps (the restarts train in parallel), a short refinement
+        steps = max(300_000, 300 * h)
+        procedure = dict(
+            restarts=4, keep_best=True, select_steps=max(10_000, 20 * h), refine_nodes=REFINE_NODES,
+            refine_trees=300, refine_episodes=30,
+        )  # fmt: skip
     schedule = {"epsilon_start": 1.0, "epsilon_end": 0.05, "epsilon_fraction": 0.1}
     if algo == "cqi":
         params: dict[str, Any] = dict(
