@@ -34,6 +34,8 @@ def test_train_writes_policy_and_metrics_then_eval_reads_them(tmp_path, capsys):
             "20000",
             "--eval-steps",
             "3000",
+            "--refine-trees",
+            "200",
             "--seed",
             "0",
             "--out",
@@ -44,7 +46,7 @@ def test_train_writes_policy_and_metrics_then_eval_reads_them(tmp_path, capsys):
     printed = capsys.readouterr().out
     settings, tree = printed.split("\n", 2)[:2]
     assert settings.startswith("settings derived from CartPole-v1 (horizon 500,")
-    assert settings.endswith("flags given: --steps, --gamma, --alpha, --split-threshold-max")
+    assert settings.endswith("flags given: --steps, --refine-trees, --gamma, --alpha, --split-threshold-max")
     assert tree.startswith("|--- ") and "evaluation at epsilon 0.05: mean reward" in printed
     metrics = json.loads((out / "metrics.json").read_text())
     policy = json.loads((out / "policy.json").read_text())
@@ -102,6 +104,8 @@ def test_same_seed_same_files(tmp_path, capsys):
                     "0.1",
                     "--split-threshold-max",
                     "0.5",
+                    "--refine-trees",
+                    "300",
                     "--seed",
                     "3",
                     "--out",

@@ -106,7 +106,8 @@ def cmd_refine(args: argparse.Namespace) -> int:
         else:
             result = refine_restarts(policy, env, restarts=args.restarts, ray=args.ray, **settings)
     save_policy(result.policy, out / "policy.json")
-    record = {**result.record(), "moves": [m.to_dict() for m in result.moves], "env": choice.id}
+    record = {**result.record(), "seconds": round(result.seconds, 3), "moves": [m.to_dict() for m in result.moves],
+              "env": choice.id}  # fmt: skip
     write_text(out / "refinement.json", json.dumps(record, indent=1) + "\n")
     print(f"{args.policy_file} on {choice.id}, refined within {args.max_nodes} nodes (seed {result.seed}):")
     print(result.table())

@@ -117,11 +117,12 @@ class Refinement:
         return "\n".join(f"{r[0]:<{width[0]}}  {r[1]:>{width[1]}}  {r[2]:>{width[2]}}" for r in rows)
 
     def record(self) -> dict[str, Any]:
-        """JSON-ready summary (for a policy's metadata and metrics.json)."""
+        """JSON-ready summary (for a policy's metadata and metrics.json): what was done, not how
+        long it took, so that the same seed writes the same file."""
         return dict(
             before=self.before, after=self.after, search_before=self.search_before, search_after=self.search_after,
             nodes_before=self.nodes_before, nodes_after=self.nodes_after, moves=len(self.moves),
-            trees_judged=self.trees_judged, seconds=round(self.seconds, 3), seed=self.seed, engine=self.engine,
+            trees_judged=self.trees_judged, seed=self.seed, engine=self.engine,
             search_episodes=self.search_episodes, validation_episodes=self.validation_episodes,
             restart=self.restart,
         )  # fmt: skip

@@ -114,26 +114,31 @@ class Teacher:
         try:
             return fn(x)
         except Exception as e:  # the teacher's own error, said in one line
-            shown = np.array2string(np.asarray(x), precision=4, threshold=8)
-            raise ValueError(f"the teacher {self.name} raised {type(e).__name__}: {e} (on the state {shown})") from e
+            raise ValueError(
+                f"the teacher {self.name} raised {type(e).__name__}: {e} (on the state {state_text(x)})"
+            ) from e
 
     def _index(self, action: Any, obs: np.ndarray) -> int:
-        shown = np.array2string(np.asarray(obs), precision=4, threshold=8)
         if self.action_set is not None:
             values = np.asarray(action, dtype=np.float64) if np.asarray(action).dtype.kind in "fiub" else None
             if values is None or values.size != self.action_set.dims or not np.isfinite(values).all():
                 raise ValueError(
-                    f"the teacher {self.name} gave the action {action!r} for the state {shown}, which is not "
-                    f"{self.action_set.dims} finite number(s) of the action space {self.space}"
+                    f"the teacher {self.name} gave the action {action!r} for the state {state_text(obs)}, which is "
+                    f"not {self.action_set.dims} finite number(s) of the action space {self.space}"
                 )
             return int(self.action_set.nearest(values.reshape(1, -1))[0])
         a = whole_number(action)
         if a is None or not 0 <= a < self.n_actions:
             raise ValueError(
-                f"the teacher {self.name} gave the action {action!r} for the state {shown}, which is not in the "
-                f"environment's action space Discrete({self.n_actions}); a teacher must give one of its actions"
+                f"the teacher {self.name} gave the action {action!r} for the state {state_text(obs)}, which is not in "
+                f"the environment's action space Discrete({self.n_actions}); a teacher must give one of its actions"
             )
         return a
+
+
+def state_text(x: Any) -> str:
+    """A state as an error message shows it (short)."""
+    return np.array2string(np.asarray(x), precision=4, threshold=8)
 
 
 def whole_number(action: Any) -> int | None:
