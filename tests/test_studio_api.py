@@ -395,7 +395,7 @@ def test_env_flag_overrides_the_recorded_one_and_must_fit(main_policy, tmp_path)
     )
     cqi.save_policy(with_env, tmp_path / "gone.json")  # a recorded environment that cannot be made: said
     env = ok(client_for(tmp_path / "gone.json").get("/api/state"))["env"]
-    assert env["available"] is False and "cannot make environment 'Gone-v9' (recorded in the policy)" in env["reason"]
+    assert env["available"] is False and "'Gone-v9', is not registered with Gymnasium" in env["reason"]
 
 
 # -- malformed requests, everywhere -----------------------------------------------------------

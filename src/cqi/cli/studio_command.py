@@ -86,6 +86,8 @@ def cmd_studio(args: argparse.Namespace) -> int:
     url = url_of(sock)
     studio = app.state.studio
     print(f"cqi studio: {args.policy_file} on {studio.env.describe()}: open {url}  (Ctrl-C to stop)", flush=True)
+    if studio.env.no_env is not None:
+        print(f"cqi studio: no evaluation: {studio.env.no_env}", file=sys.stderr, flush=True)
     try:
         serve(app, sock)
     finally:
