@@ -3,13 +3,17 @@ the Python export's exactness, and names that try to break out of a label or a c
 
 from __future__ import annotations
 
+import json
+import re
 import sys
+import unicodedata
 
 import numpy as np
 import pytest
 
-from cqi import TreePolicy
-from cqi.policy.export import ACTION_COLOURS, action_colour
+import cqi
+from cqi import PolicyFormatError, TreePolicy
+from cqi.policy.export import ACTION_COLOURS, action_colour, node_label
 
 pytestmark = pytest.mark.core
 
@@ -165,8 +169,10 @@ def test_python_of_a_single_leaf_and_of_float32_thresholds():
 
 
 def test_names_cannot_escape_labels_or_comments():
-    names = ['quote"d\\back', "x\nraise SystemExit('injected')\r\u2028"]
-    policy = small_tree(feature_names=names, action_names=["a\n", "b\x00", 'c"'])
+    policy = small_tree(feature_names=['quote"d\\back', "x"], action_names=["a", "b", 'c"'])
+    # Names a policy refuses when it is built (see the next tests), put in afterwards.
+    policy.feature_names[1] = "x\nraise SystemExit('injected')\r\u2028"
+    policy.action_names[:2] = ["a\n", "b\x00"]
     act = run_python(policy.to_python())  # the newline in a name stays inside its comment
     assert act([0.7, 0.0]) == 2
     assert "\nraise" not in policy.to_python() and "\\nraise" in policy.to_python()
@@ -264,3 +270,78 @@ def test_long_names_are_cut_in_labels_but_kept_in_the_policy():
     assert [act(x) for x in obs] == policy.predict(obs)[0].tolist() == [0, 2, 1]
     assert policy.explain(obs[2]).steps[0].test == "n" * 77 + "... >= 0.500"
     assert policy.feature_names[0] == long and policy.action_names[2] == "r" * 81
+
+
+# Names that act instead of showing: ANSI escapes that retitle (OSC) and clear the terminal (CSI),
+# a newline that forges a tree line, C1's one-byte CSI, a bell, DEL, NUL, a tab, line and
+# paragraph separators (str.splitlines breaks on them), a bidirectional override, a zero-width
+# space and a lone surrogate.
+ACTING = [
+    "\x1b]0;pwned\x07", "\x1b[2J\x1b[H", "speed\n|--- action: stop", "cr\rover", "\x9b31m", "bell\x07", "del\x7f",
+    "nul\x00", "tab\there", "line\u2028sep", "para\u2029sep", "\u202eevil", "zero\u200bwidth", "half\ud800",
+]  # fmt: skip
+UNSAFE_CATEGORIES = {"Cc", "Cf", "Cs", "Zl", "Zp"}
+
+
+def unsafe_in(text: str) -> list[str]:
+    return [ch for ch in text if unicodedata.category(ch) in UNSAFE_CATEGORIES and ch != "\n"]
+
+
+@pytest.mark.parametrize("name", ACTING)
+def test_a_policy_refuses_names_that_would_act_however_it_is_built(name, tmp_path):
+    first = next(ch for ch in name if unicodedata.category(ch) in UNSAFE_CATEGORIES)
+    code_point = re.escape(f"U+{ord(first):04X}")
+    with pytest.raises(PolicyFormatError, match=rf"feature_names\[0\] .* \({code_point}\).*rename it"):
+        small_tree(feature_names=[name, "angle"])
+    with pytest.raises(PolicyFormatError, match=rf"action_names\[2\] .* \({code_point}\)"):
+        small_tree(action_names=["stop", "left", name])
+    data = small_tree().to_dict()
+    data["feature_names"][1] = name
+    with pytest.raises(PolicyFormatError, match=r"feature_names\[1\]"):
+        TreePolicy.from_dict(data)
+    path = tmp_path / "policy.json"
+    path.write_text(json.dumps(data))  # (JSON writes the characters as escapes; the loader reads them back)
+    with pytest.raises(PolicyFormatError, match=r"feature_names\[1\]"):
+        cqi.load_policy(path)
+
+
+def test_a_learner_given_such_names_cannot_make_a_policy_of_them():
+    import gymnasium as gym
+
+    space = gym.spaces.Box(-1.0, 1.0, shape=(2,))
+    agent = cqi.CQI(space, gym.spaces.Discrete(2), feature_names=["x\n|--- action: a0", "y"], seed=0)
+    with pytest.raises(PolicyFormatError, match=r"feature_names\[0\] .*U\+000A"):
+        agent.policy  # noqa: B018
+    agent = cqi.CQI(space, gym.spaces.Discrete(2), action_names=["go", "\x1b[2J"], seed=0)
+    with pytest.raises(PolicyFormatError, match=r"action_names\[1\] .*U\+001B"):
+        agent.policy  # noqa: B018
+
+
+def test_names_are_kept_whole_when_they_only_look_unusual():
+    names = ["café α", "nb\u00a0sp", 'quote"d', "back\\slash", "emoji \U0001f916"]
+    policy = small_tree(feature_names=names[:2], action_names=names[2:])
+    assert TreePolicy.from_dict(policy.to_dict()).feature_names == names[:2]
+    assert "café α < 0.500" in policy.to_text()
+
+
+def test_every_export_escapes_a_name_that_would_act():
+    """A name changed on a policy after it was built (the policy refuses it at construction)
+    still reaches no output as it is: text, DOT, Python, labels and explanations."""
+    policy = small_tree()
+    policy.feature_names[:] = ["\x1b]0;pwned\x07speed", "angle\n|--- action: stop\u2028"]
+    policy.action_names[:] = ["\x1b[2Jstop", "left\r", "right\u202e"]
+    labels = dict(show_q=True, show_visits=True, show_ids=True)
+    text = policy.to_text(**labels)
+    assert not unsafe_in(text) and text.count("\n") == 7  # the seven lines of the tree, no forged one
+    assert "|--- [0] \\x1b]0;pwned\\x07speed < 0.500\n" in text
+    assert "|   |--- [2] angle\\n|--- action: stop\\u2028 < 0.300\n" in text
+    dot = policy.to_dot(**labels)
+    assert not unsafe_in(dot) and all(line.endswith(("{", ";", "}")) for line in dot.splitlines())
+    source = policy.to_python()
+    assert not unsafe_in(source)
+    assert run_python(source)([0.7, 0.5]) == policy.predict(np.array([0.7, 0.5]))[0] == 1
+    for node in range(policy.n_nodes):
+        assert not unsafe_in(node_label(policy, node, show_q=True, show_visits=True, show_id=True, sep=" "))
+    explanation = str(policy.explain(np.array([0.7, 0.5])))
+    assert not unsafe_in(explanation) and explanation.count("\n") == 3  # a line per test, one for the leaf
+    assert "(\\x1b]0;pwned\\x07speed = 0.7)" in explanation and "action 1 (left\\r)" in explanation

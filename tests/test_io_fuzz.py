@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -38,6 +39,9 @@ scalars = (
     | st.text(max_size=8)
 )
 writable = st.none() | st.booleans() | st.integers(-(10**20), 10**20) | finite | st.text(max_size=8)
+# Names a policy accepts (no control, format or line-separator character), and characters it refuses in one.
+SAFE_NAMES = st.text(st.characters(blacklist_categories=("Cc", "Cf", "Cs", "Zl", "Zp")), max_size=5)
+ACTING_CHARACTERS = st.characters(whitelist_categories=("Cc", "Cf", "Cs", "Zl", "Zp"))
 json_values = st.recursive(
     scalars,
     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4),
@@ -74,8 +78,8 @@ def valid_policies(draw: Any) -> TreePolicy:
         q,
         action=action,
         visits=visits,
-        feature_names=draw(st.lists(st.text(max_size=5), min_size=n_features, max_size=n_features)),
-        action_names=draw(st.lists(st.text(max_size=5), min_size=n_actions, max_size=n_actions)),
+        feature_names=draw(st.lists(SAFE_NAMES, min_size=n_features, max_size=n_features)),
+        action_names=draw(st.lists(SAFE_NAMES, min_size=n_actions, max_size=n_actions)),
         metadata=draw(st.dictionaries(st.text(max_size=5), writable, max_size=2)),
     )
 
@@ -205,6 +209,20 @@ def test_corrupted_bytes_raise_only_policy_format_errors(folder, policy, edits):
     path = folder / "b.json"
     path.write_bytes(bytes(raw))
     only_format_errors(load_policy, path)
+
+
+@FUZZ
+@given(valid_policies(), st.sampled_from(["feature_names", "action_names"]), SAFE_NAMES, ACTING_CHARACTERS, SAFE_NAMES)
+def test_names_holding_a_character_that_acts_are_refused(folder, policy, key, before, character, after):
+    """Whatever the name, one control, format or line-separator character in it refuses the file."""
+    data = policy.to_dict()
+    data[key][-1] = before + character + after
+    path = folder / "n.json"
+    path.write_text(json.dumps(data), encoding="utf-8")  # (JSON writes them as escapes, even surrogates)
+    code_point = re.escape(f"U+{ord(character):04X}")
+    for load, source in ((load_policy, path), (policy_from_dict, data)):
+        with pytest.raises(PolicyFormatError, match=rf"{key}\[{len(data[key]) - 1}\] .*\({code_point}\)"):
+            load(source)
 
 
 @pytest.mark.parametrize(

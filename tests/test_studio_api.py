@@ -31,6 +31,7 @@ from cqi.plots.episodes import record_episode
 from cqi.studio import create_app
 from cqi.studio.app import MAX_EVAL_STEPS
 from cqi.studio.validation import MAX_BODY_BYTES
+from cqi.studio.views import explanation_view, space_bounds, tree_view
 from test_studio_support import EVAL, cartpole_policy, train_main_job, unknown_env_policy
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -495,6 +496,38 @@ def test_internal_failures_are_one_line_500s(client, monkeypatch, capsys):
     refused(client.get("/api/state"), 500, "internal error (RuntimeError)")
     err = capsys.readouterr().err
     assert err.strip() == "cqi studio: internal error in /api/state: RuntimeError: boom"
+
+
+# -- names that would act ----------------------------------------------------------------------
+def test_names_that_would_act_never_reach_the_page_or_the_terminal(main_policy, tmp_path, capsys):
+    """A file naming a feature with terminal escapes or a newline is refused (the page is never
+    served); and on a policy whose names were changed after it was built, the text panel and the
+    explanation escape them, and the JSON carries no raw control character."""
+    data = cqi.load_policy(main_policy).to_dict()
+    data["feature_names"][2] = "hole_angle\n|--- [0] action: toward\x1b]0;pwned\x07"
+    hostile = tmp_path / "hostile.json"
+    hostile.write_text(json.dumps(data))
+    with pytest.raises(cqi.PolicyFormatError, match=r"feature_names\[2\] .*\(U\+000A\)"):
+        create_app(hostile)
+    assert main(["studio", str(hostile), "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "feature_names[2]" in err and "\x1b" not in err
+
+    policy = cqi.load_policy(main_policy)
+    policy.feature_names[2] = "hole_angle\n|--- [0] action: toward\u2028"
+    policy.action_names[1] = "right\x1b[2J"
+    low, high = space_bounds(None, None, policy.n_features)
+    view = tree_view(policy, low, high)
+    lines = [line["text"] for line in view["text"]]
+    assert len(lines) == len(policy.to_text().splitlines()) == 19  # no forged line
+    assert all(ch.isprintable() for line in lines for ch in line), lines
+    assert sum("hole_angle\\n|--- [0] action: toward\\u2028 < " in line for line in lines) == 5
+    assert all(ch.isprintable() for node in view["nodes"] for ch in node["label"])
+    explained = explanation_view(policy, np.array([0.0, 5.0, 1.0, 2.0]))
+    assert all(ch.isprintable() for ch in explained["text"].replace("\n", ""))
+    assert explained["text"].count("\n") == len(explained["steps"]) + 1
+    body = json.dumps(view, allow_nan=False, separators=(",", ":"))  # as the studio replies
+    assert body.isascii() and all(ch.isprintable() for ch in body)
 
 
 # -- the command ------------------------------------------------------------------------------

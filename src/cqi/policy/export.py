@@ -18,6 +18,8 @@ from __future__ import annotations
 import keyword
 from typing import TYPE_CHECKING
 
+from cqi.core.text import escaped
+
 if TYPE_CHECKING:
     from cqi.policy.tree_policy import TreePolicy
 
@@ -50,8 +52,11 @@ def node_tag(node: int) -> str:
 
 def label_name(name: str) -> str:
     """A name as one node's label shows it: whole up to ``MAX_LABEL_NAME`` characters, else cut
-    to its first ``MAX_LABEL_NAME - 3`` followed by ``...``."""
-    return name if len(name) <= MAX_LABEL_NAME else name[: MAX_LABEL_NAME - 3] + "..."
+    to its first ``MAX_LABEL_NAME - 3`` followed by ``...``. A character that would act rather than
+    show (a control character, a line separator: :mod:`cqi.core.text`) is written as an escape: a
+    policy refuses such names when it is built, and this keeps one changed afterwards harmless."""
+    name = name if len(name) <= MAX_LABEL_NAME else name[: MAX_LABEL_NAME - 3] + "..."
+    return escaped(name)
 
 
 def condition(policy: TreePolicy, node: int, *, left: bool, decimals: int = 3, show_id: bool = False) -> str:
@@ -142,8 +147,8 @@ def to_text(
 def dot_string(text: str) -> str:
     """A DOT quoted string: line breaks of any kind become DOT's centred ``\\n``, other control
     characters the replacement character, so that a name can never end the string or the line."""
-    escaped = text.replace("\\", "\\\\").replace('"', '\\"')
-    lines = ["".join(ch if ch.isprintable() else "\ufffd" for ch in line) for line in escaped.splitlines()]
+    quoted = text.replace("\\", "\\\\").replace('"', '\\"')
+    lines = ["".join(ch if ch.isprintable() else "\ufffd" for ch in line) for line in quoted.splitlines()]
     return '"' + "\\n".join(lines) + '"'
 
 

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from cqi.core.text import unsafe_name_problem
 from cqi.errors import PolicyFormatError
 
 FORMAT = "cqi.tree"
@@ -59,6 +60,9 @@ def _names(data: dict[str, Any], key: str) -> list[str]:
     names = data.get(key)
     if not isinstance(names, list) or not names or not all(isinstance(s, str) for s in names):
         raise PolicyFormatError(f'"{key}" must be a non-empty list of strings')
+    problem = unsafe_name_problem(names, key)
+    if problem is not None:
+        raise PolicyFormatError(problem)
     return names
 
 

@@ -19,6 +19,7 @@ from numba import njit
 from cqi.core.checks import check_seed
 from cqi.core.observations import as_observation
 from cqi.core.seeding import PREDICT_EXPLORE, explore_actions, resolve_seed, stream
+from cqi.core.text import escaped, unsafe_name_problem
 from cqi.core.tree import explore_action, leaf_of
 from cqi.errors import PolicyFormatError
 from cqi.policy.editing import Draft, as_index, as_threshold
@@ -439,6 +440,14 @@ def validate_tree(p: TreePolicy) -> None:
     n_features = len(p.feature_names)
     if n_features < 1:
         raise PolicyFormatError("a policy needs at least one feature name")
+    for key in ("feature_names", "action_names"):
+        names = getattr(p, key)
+        bad = next((i for i, name in enumerate(names) if not isinstance(name, str)), None)
+        if bad is not None:
+            raise PolicyFormatError(f"{key}[{bad}] must be a string, got {type(names[bad]).__name__}")
+        problem = unsafe_name_problem(names, key)
+        if problem is not None:
+            raise PolicyFormatError(problem)
     parents = np.zeros(n, dtype=np.int64)
     for node in range(n):
         f = p.feature[node]
@@ -501,7 +510,7 @@ class Step:
         value = f"{self.value:.6g}"
         if (float(value) < self.threshold) != self.went_left:  # rounding would put it on the wrong side
             value = repr(self.value)
-        seen = f"{self.feature_name} = {value}"
+        seen = f"{escaped(self.feature_name)} = {value}"
         return f"node {self.node}: {self.test} ({seen}) -> {self.side} to node {self.next_node}"
 
 
@@ -524,7 +533,7 @@ class Explanation:
 
     def __str__(self) -> str:
         tests = f"{len(self.steps)} test" + ("" if len(self.steps) == 1 else "s")
-        lines = [f"action {self.action} ({self.action_name}), chosen by leaf {self.leaf} after {tests}:"]
+        lines = [f"action {self.action} ({escaped(self.action_name)}), chosen by leaf {self.leaf} after {tests}:"]
         lines += [f"  {step}" for step in self.steps]
         lines.append(f"  leaf {self.leaf}: {self.leaf_label}")
         return "\n".join(lines)
