@@ -7,10 +7,13 @@ from __future__ import annotations
 import base64
 import io
 import json
+import queue
 import re
 import socket
 import subprocess
 import sys
+import threading
+import urllib.error
 import urllib.request
 import warnings
 
@@ -30,6 +33,7 @@ from cqi.envs.making import choose_env
 from cqi.plots.episodes import record_episode
 from cqi.studio import create_app
 from cqi.studio.app import MAX_EVAL_STEPS
+from cqi.studio.server import allowed_hosts
 from cqi.studio.validation import MAX_BODY_BYTES
 from cqi.studio.views import explanation_view, space_bounds, tree_view
 from test_studio_support import EVAL, cartpole_policy, train_main_job, unknown_env_policy
@@ -488,6 +492,77 @@ def test_other_hosts_and_other_sites_are_refused_and_pages_carry_security_header
     refused(client.post("/api/edit", content=b"{}", headers={"content-length": "999999999"}), 413, "larger")
 
 
+TOKEN = "t0k3n-0123456789-abcdefghij"
+
+
+def test_with_a_token_every_request_must_carry_it(main_policy):
+    """As Jupyter: ``?token=`` once (a cookie for this port, then the address without it), or an
+    ``Authorization: token`` header; nothing is served without it, not even the page."""
+    anonymous = TestClient(create_app(main_policy, token=TOKEN), base_url="http://127.0.0.1:8765")
+    for path in ("/", "/api/state", "/api/download", "/static/app.js"):
+        refused(anonymous.get(path), 401, "needs its token", "?token=")
+    refused(anonymous.post("/api/edit", json={"edit": "simplify"}), 401, "needs its token")
+    refused(anonymous.get("/api/state?token=wrong"), 401)
+    refused(anonymous.get("/api/state", headers={"authorization": f"token {TOKEN}x"}), 401)
+    refused(anonymous.get("/api/state", headers={"cookie": f"cqi-studio-token-8765={TOKEN[:-1]}"}), 401)
+    refused(anonymous.get("/api/state", headers={"cookie": f"cqi-studio-token-9999={TOKEN}"}), 401)  # another port's
+    assert ok(anonymous.get("/api/state", headers={"authorization": f"token {TOKEN}"}))["policy"]["n_nodes"] == 13
+    assert ok(anonymous.get("/api/state", headers={"authorization": f"Bearer {TOKEN}"}))["revision"] == 0
+    refused(anonymous.get("/api/state", headers={"authorization": f"token {TOKEN}", "host": "evil.example"}), 400)
+
+    browser = TestClient(create_app(main_policy, token=TOKEN), base_url="http://127.0.0.1:8765")
+    first = browser.get(f"/?token={TOKEN}", follow_redirects=False)
+    assert first.status_code == 303 and first.headers["location"] == "/"
+    cookie = first.headers["set-cookie"]
+    assert cookie.startswith(f"cqi-studio-token-8765={TOKEN};") and "HttpOnly" in cookie
+    assert "SameSite=strict" in cookie and "Path=/" in cookie
+    assert first.headers["cache-control"] == "no-store" and "content-security-policy" in first.headers
+    page = browser.get("/")  # the cookie from now on
+    assert page.status_code == 200 and "cqi studio" in page.text
+    assert browser.get("/static/app.js").status_code == 200
+    ok(browser.post("/api/edit", json={"edit": "set_action", "node": 12, "action": "left"}))
+    fresh = TestClient(create_app(main_policy, token=TOKEN), base_url="http://127.0.0.1:8765")
+    kept = fresh.get(f"/api/state?token={TOKEN}&x=1", follow_redirects=False)
+    assert kept.status_code == 303 and kept.headers["location"] == "/api/state?x=1"  # other fields kept
+    other = TestClient(create_app(main_policy, token=TOKEN), base_url="http://127.0.0.1:8765")
+    sent_on = other.get(f"http://127.0.0.1:8765//evil.example/?token={TOKEN}", follow_redirects=False)
+    assert sent_on.headers["location"] == "/evil.example/"  # never to another site ("//evil.example/")
+
+
+def test_tokens_are_compared_in_constant_time(main_policy, monkeypatch):
+    import cqi.studio.app as studio_app
+
+    compared = []
+    real = studio_app.hmac.compare_digest
+
+    def spy(a, b):
+        compared.append((a, b))
+        return real(a, b)
+
+    monkeypatch.setattr(studio_app.hmac, "compare_digest", spy)
+    client = TestClient(create_app(main_policy, token=TOKEN), base_url="http://127.0.0.1")
+    ok(client.get("/api/state", headers={"authorization": f"token {TOKEN}"}))
+    assert (TOKEN.encode(), TOKEN.encode()) in compared
+    with pytest.raises(ValueError, match="at least 16"):
+        create_app(main_policy, token="short")
+
+
+def test_every_mode_checks_the_host_name(main_policy):
+    """Bound to every interface the studio still refuses DNS names that are not this machine's
+    (DNS rebinding), but answers to IP addresses and names given with --allow-host."""
+    hosts = allowed_hosts("0.0.0.0", ["studio.lan"])
+    assert "*" not in hosts and {"127.0.0.1", "localhost", "::1", "studio.lan", socket.gethostname().lower()} <= set(
+        hosts
+    )
+    client = TestClient(create_app(main_policy, allowed_hosts=hosts, token=TOKEN), base_url="http://127.0.0.1")
+    auth = {"authorization": f"token {TOKEN}"}
+    refused(client.get("/api/state", headers={**auth, "host": "evil.example:8765"}), 400, "--allow-host")
+    refused(client.get("/api/state", headers={**auth, "host": "rebound.attacker.example"}), 400)
+    for host in ("192.168.1.7:8765", "[fe80::1]:8765", "studio.lan:8765", f"{socket.gethostname()}:8765"):
+        assert client.get("/api/state", headers={**auth, "host": host}).status_code == 200, host
+    assert allowed_hosts("192.168.1.7") == ("127.0.0.1", "localhost", "::1", "192.168.1.7")
+
+
 def test_internal_failures_are_one_line_500s(client, monkeypatch, capsys):
     def broken(*args, **kwargs):
         raise RuntimeError("boom")
@@ -543,6 +618,10 @@ def test_cqi_studio_mistakes_are_one_line_errors(main_policy, tmp_path, capsys):
     assert "version" in fails(tmp_path / "bad.json")
     assert "cannot make environment 'Nope-v0'" in fails(main_policy, "--env", "Nope-v0")
     assert "--port: must be in 0..65535" in fails(main_policy, "--port", "70000")
+    wrong_host = fails(main_policy, "--host", "not_a_host")
+    assert "--host not_a_host: not an address of this machine" in wrong_host and "--port" not in wrong_host
+    assert "--host 192.0.2.1: not an address of this machine" in fails(main_policy, "--host", "192.0.2.1")
+    assert "--allow-host takes a host name" in fails(main_policy, "--allow-host", "a b")
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
@@ -561,20 +640,49 @@ def test_cqi_studio_without_the_extra_says_how_to_install_it(main_policy, monkey
     assert "pip install 'cqi[studio]'" in err and err.count("\n") == 1
 
 
-def test_cqi_studio_serves_and_warns_when_reachable_from_elsewhere(main_policy):
+def lines_of(process: subprocess.Popen, streams: tuple[str, ...], timeout: float = 60) -> list[str]:
+    """The next line of each named stream of ``process``, in turn ("" for one not written in time)."""
+    out: queue.Queue[str] = queue.Queue()
+
+    def read() -> None:
+        for name in streams:
+            out.put(getattr(process, name).readline())
+
+    threading.Thread(target=read, daemon=True).start()
+    lines = []
+    for _ in streams:
+        try:
+            lines.append(out.get(timeout=timeout))
+        except queue.Empty:
+            lines.append("")
+    return lines
+
+
+def test_cqi_studio_beyond_loopback_asks_for_its_token_and_warns(main_policy):
     command = [sys.executable, "-m", "cqi", "studio", str(main_policy), "--host", "0.0.0.0", "--port", "0"]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        warning = process.stderr.readline()
-        line = process.stdout.readline()
-        url = re.search(r"open (http://127\.0\.0\.1:\d+/)", line).group(1)
+        warning, line, elsewhere = lines_of(process, ("stderr", "stdout", "stdout"))
+        match = re.search(r"open (http://127\.0\.0\.1:\d+/)\?token=([\w-]{40,})  \(Ctrl-C to stop\)", line)
+        url, token = match.group(1), match.group(2)
         direct = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # (never through a proxy)
-        with direct.open(url + "api/state", timeout=30) as response:
+        with pytest.raises(urllib.error.HTTPError) as anonymous:
+            direct.open(url + "api/state", timeout=30)
+        assert anonymous.value.code == 401
+        browser = urllib.request.build_opener(urllib.request.ProxyHandler({}), urllib.request.HTTPCookieProcessor())
+        with browser.open(f"{url}?token={token}", timeout=30) as page:  # redirected to the page, with the cookie
+            assert page.url == url and b"cqi studio" in page.read()
+        with browser.open(url + "api/state", timeout=30) as response:
             assert json.load(response)["policy"]["n_nodes"] == 13
+        request = urllib.request.Request(url + "api/state", headers={"Authorization": f"token {token}"})
+        with direct.open(request, timeout=30) as response:
+            assert json.load(response)["revision"] == 0
     finally:
         process.terminate()
         process.wait(timeout=15)
         process.stdout.close()
         process.stderr.close()
     assert warning.startswith("cqi studio: warning: listening on 0.0.0.0, not only on this machine")
-    assert "no login" in warning
+    assert "with its token" in warning
+    assert elsewhere.startswith(f"cqi studio: from another machine: http://{socket.gethostname()}:")
+    assert elsewhere.rstrip().endswith(f"?token={token}")

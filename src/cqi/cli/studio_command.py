@@ -8,6 +8,8 @@ exit code 2, through ``cqi.cli.main``; Ctrl-C stops the server (``cqi: interrupt
 from __future__ import annotations
 
 import argparse
+import secrets
+import socket
 import sys
 from typing import Any
 
@@ -19,8 +21,11 @@ the decision in any observation, edits (set a leaf's action, move a threshold, r
 by a leaf, simplify; undo and redo), evaluates the original and the edited policy on the same
 seeds, and downloads the edited policy as JSON (loadable by cqi eval).
 
-It listens on 127.0.0.1 (this machine only) unless --host says otherwise; it has no login, so
-another --host lets anyone who can reach that address edit and evaluate.
+It listens on 127.0.0.1 (this machine only) unless --host says otherwise. Beyond this machine it
+asks for a token: a random one, printed in the address (open it once; the browser keeps it in a
+cookie; scripts send the header Authorization: token TOKEN). In every mode it answers only to its
+own host names (and IP addresses when it listens on every interface); --allow-host adds one, for
+example the name of a proxy in front of it.
 
 examples:
   cqi studio run/policy.json
@@ -55,13 +60,29 @@ def add_commands(subparsers: Any) -> None:
     studio.add_argument(
         "--host", default="127.0.0.1", help="address to listen on (default: 127.0.0.1, this machine only)"
     )
+    studio.add_argument(
+        "--allow-host",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="also answer to this host name (a DNS name or proxy that reaches the studio); repeatable",
+    )
     studio.set_defaults(run=cmd_studio)
 
 
 def cmd_studio(args: argparse.Namespace) -> int:
     try:
         from cqi.studio import create_app
-        from cqi.studio.server import allowed_hosts, bind, is_loopback, serve, url_of
+        from cqi.studio.server import (
+            BindError,
+            allowed_hosts,
+            bind,
+            is_every_interface,
+            is_loopback,
+            resolve,
+            serve,
+            url_of,
+        )
     except ImportError as e:
         message = (
             str(e) if "cqi[studio]" in str(e) else f"cqi studio needs the studio extra: pip install 'cqi[studio]' ({e})"
@@ -69,23 +90,34 @@ def cmd_studio(args: argparse.Namespace) -> int:
         raise ImportError(message) from None
     if not args.host.strip():
         raise UsageError("--host must name an address, for example --host 127.0.0.1")
-    app = create_app(args.policy_file, args.env, allowed_hosts=allowed_hosts(args.host))
+    for name in args.allow_host:
+        if not name.strip() or any(ch in name for ch in "/ ,"):
+            raise UsageError(f"--allow-host takes a host name (for example --allow-host studio.lan), got {name!r}")
     try:
+        resolve(args.host, args.port)  # (a --host that names no address is said before the policy is loaded)
+        token = None if is_loopback(args.host) else secrets.token_urlsafe(32)
+        hosts = allowed_hosts(args.host, args.allow_host)
+        app = create_app(args.policy_file, args.env, allowed_hosts=hosts, token=token)
         sock = bind(args.host, args.port)
-    except (OSError, UnicodeError) as e:
-        reason = getattr(e, "strerror", None) or str(e)
-        hint = "; give another --port (0: any free port)" if isinstance(e, OSError) and args.port else ""
-        raise UsageError(f"cannot listen on {args.host}:{args.port} ({reason}){hint}") from None
-    if not is_loopback(args.host):
+    except BindError as e:
+        if e.flag == "--host":
+            hint = "; give an address of this machine (127.0.0.1: this machine only, 0.0.0.0: every interface)"
+        else:
+            hint = "; give another --port (0: any free port)" if args.port else ""
+        raise UsageError(f"{e}{hint}") from None
+    url = url_of(sock)
+    if token is not None:
+        url += f"?token={token}"
         print(
-            f"cqi studio: warning: listening on {args.host}, not only on this machine: anyone who can reach it "
-            "can read, edit and evaluate the policy (the studio has no login)",
+            f"cqi studio: warning: listening on {args.host}, not only on this machine: anyone who has this address "
+            "with its token can read, edit and evaluate the policy; share it only with whom you trust",
             file=sys.stderr,
             flush=True,
         )
-    url = url_of(sock)
     studio = app.state.studio
     print(f"cqi studio: {args.policy_file} on {studio.env.describe()}: open {url}  (Ctrl-C to stop)", flush=True)
+    if token is not None and is_every_interface(args.host):
+        print(f"cqi studio: from another machine: {url.replace('127.0.0.1', socket.gethostname(), 1)}", flush=True)
     if studio.env.no_env is not None:
         print(f"cqi studio: no evaluation: {studio.env.no_env}", file=sys.stderr, flush=True)
     try:

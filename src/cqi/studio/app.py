@@ -31,6 +31,8 @@ Evaluations and pictures run one at a time, off the event loop, with capped budg
 from __future__ import annotations
 
 import functools
+import hmac
+import ipaddress
 import json
 import re
 import sys
@@ -39,15 +41,16 @@ from collections import OrderedDict
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlencode
 
 try:
     from starlette.applications import Starlette
     from starlette.concurrency import run_in_threadpool
-    from starlette.datastructures import Headers
+    from starlette.datastructures import Headers, QueryParams
     from starlette.exceptions import HTTPException
     from starlette.middleware import Middleware
     from starlette.requests import Request
-    from starlette.responses import HTMLResponse, Response
+    from starlette.responses import HTMLResponse, RedirectResponse, Response
     from starlette.routing import Mount, Route
     from starlette.staticfiles import StaticFiles
     from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -61,6 +64,7 @@ from cqi.errors import PolicyFormatError
 from cqi.policy.io import load_policy
 from cqi.policy.tree_policy import TreePolicy
 from cqi.studio.environment import StudioEnv, one_line
+from cqi.studio.server import IP_LITERALS
 from cqi.studio.session import Edit, EditRefused, StudioSession
 from cqi.studio.validation import (
     MAX_BODY_BYTES,
@@ -77,6 +81,7 @@ from cqi.version import __version__
 
 STATIC = Path(__file__).resolve().parent / "static"
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1")
+TOKEN_COOKIE = "cqi-studio-token-{port}"  # (cookies are shared by every port of a host: one name per studio)
 
 MAX_EVAL_STEPS = 200_000  # per policy and request
 MAX_EPISODE_STEPS = 250  # frames of one pictured episode
@@ -148,15 +153,36 @@ def host_name(host: str) -> str:
     return host.rsplit(":", 1)[0] if host.count(":") == 1 else host
 
 
-class Guard:
-    """ASGI middleware: requests only under an allowed ``Host`` name (no DNS rebinding), no
-    cross-site requests that change anything, bodies refused early when declared too large,
-    and security headers on every response."""
+def is_ip_literal(name: str) -> bool:
+    try:
+        ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    return True
 
-    def __init__(self, app: ASGIApp, allowed_hosts: tuple[str, ...] | None, max_body: int) -> None:
+
+def same_token(given: str, token: str) -> bool:
+    """Whether ``given`` is the studio's token, compared in constant time."""
+    return hmac.compare_digest(given.encode("utf-8", "replace"), token.encode("utf-8"))
+
+
+class Guard:
+    """ASGI middleware: requests only under an allowed ``Host`` name (no DNS rebinding), only
+    with the studio's token when it has one, no cross-site requests that change anything,
+    bodies refused early when declared too large, and security headers on every response.
+
+    The token (as Jupyter's): ``?token=...`` in the address once, which sets a cookie for this
+    studio's port and sends the browser on to the same address without it; or an
+    ``Authorization: token ...`` (or ``Bearer ...``) header, for scripts. Compared in constant time.
+    """
+
+    def __init__(
+        self, app: ASGIApp, allowed_hosts: tuple[str, ...] | None, max_body: int, token: str | None = None
+    ) -> None:
         self.app = app
         self.allowed = None if allowed_hosts is None or "*" in allowed_hosts else {h.lower() for h in allowed_hosts}
         self.max_body = max_body
+        self.token = token
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -169,10 +195,21 @@ class Guard:
             return
         await self.app(scope, receive, self.secured(send))
 
+    def host_allowed(self, host: str) -> bool:
+        if self.allowed is None:
+            return True
+        name = host_name(host)
+        return name in self.allowed or (IP_LITERALS in self.allowed and is_ip_literal(name))
+
     def refusal(self, scope: Scope, headers: Headers) -> Response | None:
         host = headers.get("host", "")
-        if self.allowed is not None and host_name(host) not in self.allowed:
-            return error(400, f"this studio answers only to {', '.join(sorted(self.allowed))}, not {host!r}")
+        if not self.host_allowed(host):
+            names = ", ".join(sorted("any IP address" if h == IP_LITERALS else h for h in self.allowed or ()))
+            return error(400, f"this studio answers only to {names}, not {host[:100]!r} (cqi studio --allow-host NAME)")
+        if self.token is not None:
+            refused = self.token_refusal(scope, headers)
+            if refused is not None:
+                return refused
         if scope["method"] not in ("GET", "HEAD"):
             site = headers.get("sec-fetch-site")
             origin = headers.get("origin")
@@ -184,6 +221,33 @@ class Guard:
         if length is not None and (not length.isdigit() or int(length) > self.max_body):
             return error(413, f"the request body is larger than {self.max_body} bytes")
         return None
+
+    def token_refusal(self, scope: Scope, headers: Headers) -> Response | None:
+        """None when the request carries the token; a redirect setting the cookie when it came
+        in the address; else a 401."""
+        assert self.token is not None
+        cookie_name = TOKEN_COOKIE.format(port=(scope.get("server") or ("", 0))[1])
+        scheme, _, credential = headers.get("authorization", "").partition(" ")
+        if scheme.lower() in ("token", "bearer") and same_token(credential.strip(), self.token):
+            return None
+        cookies = Request(scope).cookies
+        if cookie_name in cookies and same_token(cookies[cookie_name], self.token):
+            return None
+        query = QueryParams(scope.get("query_string", b"").decode("latin-1"))
+        if same_token(query.get("token", ""), self.token):
+            if scope["method"] not in ("GET", "HEAD"):
+                return None
+            rest = urlencode([(k, v) for k, v in query.multi_items() if k != "token"])
+            path = "/" + str(scope.get("path", "/")).lstrip("/")  # (never "//host": another site)
+            response = RedirectResponse(path + (f"?{rest}" if rest else ""), status_code=303)
+            response.set_cookie(cookie_name, self.token, httponly=True, samesite="strict", path="/")
+            response.headers["cache-control"] = "no-store"
+            return response
+        return error(
+            401,
+            "this studio needs its token: open the address cqi studio printed (it ends in ?token=...), "
+            "or send the header Authorization: token TOKEN",
+        )
 
     @staticmethod
     def secured(send: Send) -> Send:
@@ -456,11 +520,16 @@ def create_app(
     env_id: str | None = None,
     *,
     allowed_hosts: tuple[str, ...] | None = LOOPBACK_HOSTS,
+    token: str | None = None,
 ) -> Starlette:
     """The studio for the policy file ``policy_path`` (validated JSON), on the environment
     ``env_id`` or else the one the policy records. ``allowed_hosts``: the host names requests
-    may address (default: this machine's loopback names; ``("*",)`` or None: any). Raises
+    may address (default: this machine's loopback names; :data:`IP_LITERALS` among them: any IP
+    address; ``("*",)`` or None: any name). ``token``: when given, every request must carry it
+    (see :class:`Guard`; ``cqi studio`` makes one whenever it listens beyond loopback). Raises
     ``PolicyFormatError`` for a malformed file and ``ValueError`` for an unknown environment."""
+    if token is not None and (not isinstance(token, str) or len(token) < 16 or not token.isascii()):
+        raise ValueError("token must be a string of at least 16 ASCII characters (secrets.token_urlsafe() makes one)")
     studio = Studio(policy_path, env_id)
     routes = [
         Route("/", api(studio.index), methods=["GET"]),
@@ -478,7 +547,7 @@ def create_app(
     app = Starlette(
         routes=routes,
         exception_handlers={HTTPException: http_error},
-        middleware=[Middleware(Guard, allowed_hosts=allowed_hosts, max_body=MAX_BODY_BYTES)],
+        middleware=[Middleware(Guard, allowed_hosts=allowed_hosts, max_body=MAX_BODY_BYTES, token=token)],
     )
     app.state.studio = studio
     return app
