@@ -5,6 +5,7 @@ command-line mistakes."""
 from __future__ import annotations
 
 import base64
+import gc
 import io
 import json
 import queue
@@ -13,6 +14,7 @@ import socket
 import subprocess
 import sys
 import threading
+import tracemalloc
 import urllib.error
 import urllib.request
 import warnings
@@ -34,6 +36,7 @@ from cqi.plots.episodes import record_episode
 from cqi.studio import create_app
 from cqi.studio.app import MAX_EVAL_STEPS
 from cqi.studio.server import allowed_hosts
+from cqi.studio.session import Edit, StudioSession
 from cqi.studio.validation import MAX_BODY_BYTES
 from cqi.studio.views import explanation_view, space_bounds, tree_view
 from test_studio_support import EVAL, cartpole_policy, train_main_job, unknown_env_policy
@@ -105,7 +108,7 @@ def test_state_shows_the_tree_its_boxes_visits_and_text(client, main_policy):
     assert state["env"]["available"] and state["env"]["compiled"] and state["env"]["robotnav"]
     assert state["env"]["episodes"] is None and state["env"]["action_map"] is None
     assert state["history"]["entries"] == [
-        {"index": 0, "text": "loaded policy.json: 13 nodes", "n_nodes": 13, "current": True, "undone": False}
+        {"index": 0, "text": "loaded policy.json", "n_nodes": 13, "current": True, "undone": False}
     ]
     assert not state["modified"] and state["revision"] == 0
 
@@ -134,7 +137,7 @@ def test_set_action_undo_redo_and_a_new_edit_drops_the_undone(client, main_polic
     ok(edit(client, edit="set_action", node=11, action=0))  # by index
     history = ok(client.get("/api/state"))["history"]
     assert [e["text"] for e in history["entries"]] == [
-        "loaded policy.json: 13 nodes",
+        "loaded policy.json",
         "leaf 11: action left \u2192 toward",
     ]
     assert not history["can_redo"]
@@ -197,6 +200,59 @@ def test_refused_edits_say_why_and_change_nothing(client, body, status, words):
     refused(edit(client, **body), status, *words)
     state = ok(client.get("/api/state"))
     assert state["revision"] == 0 and len(state["history"]["entries"]) == 1
+
+
+def session_memory(session, edits: int, node: int, names: tuple[str, str], start: int = 0) -> list[int]:
+    """The bytes Python holds (tracemalloc) after each of ``edits`` more edits toggling ``node``."""
+    out = []
+    for i in range(start, start + edits):
+        session.apply(Edit("set_action", node, names[i % 2]))
+        out.append(tracemalloc.get_traced_memory()[0])
+    return out
+
+
+def test_the_edit_history_is_linear_in_its_size_and_capped(main_policy):
+    """Each edit copied all the metadata, every earlier edit included, into the new policy, and
+    1,000 policies were kept: memory grew with the square of the edits (202 to 1,273 MiB RSS
+    over 6,000 edits). Now the second 300 edits cost what the first 300 did."""
+    policy = cqi.load_policy(main_policy)
+    session = StudioSession(policy)
+    gc.collect()
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        first = session_memory(session, 300, 12, ("left", "right"))
+        second = session_memory(session, 300, 12, ("left", "right"), start=300)
+    finally:
+        tracemalloc.stop()
+    grew_first, grew_second = first[-1] - base, second[-1] - first[-1]
+    assert grew_second < 1.3 * grew_first, (grew_first, grew_second)
+    assert grew_second / 300 < 5_000  # bytes per kept edit of a 13-node tree (was about 60 kB at 600 edits)
+    download = session.download()
+    assert len(download.metadata["edits"]) == 600 and download.metadata["studio"]["edits"] == 600
+    assert download.metadata["edits"][0] == {"edit": "set_action", "node": 12, "old": "right", "new": "left"}
+    assert download.metadata["env"] == policy.metadata["env"]
+
+
+def test_the_history_keeps_at_most_its_caps_and_the_download_every_edit(main_policy):
+    policy = cqi.load_policy(main_policy).with_action(5, "left")  # an edit made before loading
+    session = StudioSession(policy, max_history=20)
+    for i in range(50):
+        session.apply(Edit("set_action", 12, ("left", "right")[i % 2]))
+    assert len(session.history()) == 20 and session.dropped == 31 and session.can_undo
+    for _ in range(19):
+        session.undo()
+    assert not session.can_undo and session.current == policy  # undoing everything: the policy as loaded
+    assert session.download().metadata["edits"] == policy.metadata["edits"]
+    session.redo()  # the first kept step was made on top of the 31 dropped edits: all are listed
+    edits = session.download().metadata["edits"]
+    assert len(edits) == 1 + 32 and edits[1]["new"] == "left" and edits[-1]["new"] == "right"
+    assert session.current == policy.with_action(12, "right")
+    by_nodes = StudioSession(policy, max_history_nodes=13 * 6)  # six 13-node trees
+    for i in range(10):
+        by_nodes.apply(Edit("set_action", 12, ("left", "right")[i % 2]))
+    assert [e["n_nodes"] for e in by_nodes.history()] == [13] * 6 and by_nodes.dropped == 5
+    assert len(by_nodes.download().metadata["edits"]) == 1 + 10
 
 
 # -- explaining -------------------------------------------------------------------------------

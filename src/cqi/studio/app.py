@@ -31,6 +31,7 @@ Evaluations and pictures run one at a time, off the event loop, with capped budg
 from __future__ import annotations
 
 import functools
+import hashlib
 import hmac
 import ipaddress
 import json
@@ -449,7 +450,8 @@ class Studio:
         return reply({**results, "settings": settings, "compiled": self.env.compiled, "revision": revision})
 
     def evaluation(self, policy: TreePolicy, steps: int, epsilon: float, seed: int) -> dict[str, Any]:
-        key = (json.dumps({**policy.to_dict(), "metadata": None}, sort_keys=True), steps, epsilon, seed)
+        tree = json.dumps({**policy.to_dict(), "metadata": None}, sort_keys=True).encode()
+        key = (hashlib.sha256(tree).hexdigest(), steps, epsilon, seed)  # (a digest: the cache stays small)
         if key in self.evaluations:
             self.evaluations.move_to_end(key)
             return self.evaluations[key]
