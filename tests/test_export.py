@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
 import sys
 import unicodedata
 
@@ -345,3 +346,22 @@ def test_every_export_escapes_a_name_that_would_act():
     explanation = str(policy.explain(np.array([0.7, 0.5])))
     assert not unsafe_in(explanation) and explanation.count("\n") == 3  # a line per test, one for the leaf
     assert "(\\x1b]0;pwned\\x07speed = 0.7)" in explanation and "action 1 (left\\r)" in explanation
+
+
+def test_cqi_show_imports_only_what_it_needs(tmp_path):
+    """``cqi show`` reads and prints a policy: the learners, the training loops, the experiments,
+    the compiled environments and matplotlib are not imported (they were: 3.3 s of the 10.5 s
+    ``cqi show`` took on a 100,000-deep chain)."""
+    path = tmp_path / "policy.json"
+    cqi.save_policy(small_tree(), path)
+    code = (
+        "import sys; from cqi.cli.main import main; code = main(['show', sys.argv[1]]); "
+        "print(' '.join(sorted(sys.modules)), file=sys.stderr); sys.exit(code)"
+    )
+    done = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout == small_tree().to_text()
+    loaded = set(done.stderr.split())
+    for heavy in ("cqi.learners", "cqi.training", "cqi.experiments", "cqi.envs.robotnav", "cqi.envs.compiled",
+                  "cqi.plots", "matplotlib", "cqi.cli.run_commands", "cqi.cli.common", "cqi.studio"):  # fmt: skip
+        assert not any(m == heavy or m.startswith(heavy + ".") for m in loaded), heavy

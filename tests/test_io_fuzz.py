@@ -7,6 +7,7 @@ import copy
 import json
 import re
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +16,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cqi import PolicyFormatError, TreePolicy, load_policy
+from cqi import PolicyFormatError, TreePolicy, load_policy, save_policy
+from cqi.policy.format import node_by_node_arrays, well_formed_arrays
+from cqi.policy.tree_policy import check_node_by_node, tree_is_sound
 
 policy_from_dict = TreePolicy.from_dict
 
@@ -223,6 +226,108 @@ def test_names_holding_a_character_that_acts_are_refused(folder, policy, key, be
     for load, source in ((load_policy, path), (policy_from_dict, data)):
         with pytest.raises(PolicyFormatError, match=rf"{key}\[{len(data[key]) - 1}\] .*\({code_point}\)"):
             load(source)
+
+
+def same_arrays(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:
+    return a.keys() == b.keys() and all(
+        a[k].dtype == b[k].dtype and a[k].shape == b[k].shape and np.array_equal(a[k], b[k], equal_nan=True) for k in a
+    )
+
+
+def node_by_node(data: dict[str, Any]) -> dict[str, np.ndarray] | None:
+    try:
+        return node_by_node_arrays(data["nodes"], len(data["feature_names"]), len(data["action_names"]))
+    except PolicyFormatError:
+        return None
+
+
+@FUZZ
+@given(st.one_of(valid_policies().map(lambda p: p.to_dict()), mutated()))
+def test_the_fast_loader_builds_exactly_what_the_node_by_node_check_builds(data):
+    """The loader checks well-formed nodes list by list and falls back to the node-by-node check
+    (which names the problem) otherwise: it must accept exactly the same files, and build the same
+    arrays, or the fast path could let through what the careful one refuses."""
+    shape_ok = (
+        isinstance(data, dict) and isinstance(data.get("nodes"), list) and data["nodes"]
+        and all(isinstance(data.get(k), list) and data[k] for k in ("feature_names", "action_names"))
+    )  # fmt: skip
+    if not shape_ok:
+        return
+    fast = well_formed_arrays(data["nodes"], len(data["feature_names"]), len(data["action_names"]))
+    slow = node_by_node(data)
+    if fast is not None:
+        assert slow is not None and same_arrays(fast, slow)
+
+
+@FUZZ
+@given(valid_policies())
+def test_valid_files_take_the_fast_path(policy):
+    data = json.loads(json.dumps(policy.to_dict()))
+    fast = well_formed_arrays(data["nodes"], policy.n_features, policy.n_actions)
+    assert fast is not None and same_arrays(fast, node_by_node(data))
+
+
+tree_arrays = st.integers(1, 9).flatmap(
+    lambda n: st.fixed_dictionaries(
+        {
+            "feature": st.lists(st.integers(-2, 2), min_size=n, max_size=n),
+            "threshold": st.lists(st.sampled_from([0.5, 1.0, float("inf")]), min_size=n, max_size=n),
+            "left": st.lists(st.integers(-1, n), min_size=n, max_size=n),
+            "right": st.lists(st.integers(-1, n), min_size=n, max_size=n),
+            "action": st.lists(st.integers(-1, 2), min_size=n, max_size=n),
+        }
+    )
+)
+
+
+@FUZZ
+@given(tree_arrays)
+def test_the_whole_array_tree_check_agrees_with_the_node_by_node_one(arrays):
+    """Random arrays (cycles, orphans, shared children, bad leaves): the pointer-jumping check
+    accepts exactly the trees the node-by-node walk accepts."""
+    n = len(arrays["feature"])
+    policy = TreePolicy.__new__(TreePolicy)  # (the arrays as they are, unchecked)
+    policy.feature = np.array(arrays["feature"], dtype=np.int64)
+    policy.threshold = np.array(arrays["threshold"])
+    policy.children_left = np.array(arrays["left"], dtype=np.int64)
+    policy.children_right = np.array(arrays["right"], dtype=np.int64)
+    policy.action = np.array(arrays["action"], dtype=np.int64)
+    policy.q = np.zeros((n, 2))
+    sound = tree_is_sound(policy, 2, 2)
+    try:
+        check_node_by_node(policy, 2, 2)
+    except PolicyFormatError:
+        assert not sound
+    except AssertionError:  # the walk found nothing wrong, so the whole-array check must agree
+        assert sound
+    else:
+        pytest.fail("check_node_by_node returns only by raising")  # (it is called only when unsound)
+
+
+def test_loading_a_100000_deep_chain_is_close_to_parsing_its_json(tmp_path):
+    """The loader's checks once took four to five times as long as parsing the JSON itself
+    (2.5 s of 10.5 for ``cqi show`` on this chain); now about as long again as the parse."""
+    n = 100_000
+    feature = np.r_[np.zeros(n, dtype=np.int64), -np.ones(n + 1, dtype=np.int64)]
+    left = np.r_[n + np.arange(n), -np.ones(n + 1, dtype=np.int64)]
+    right = np.r_[np.arange(1, n), [2 * n], -np.ones(n + 1, dtype=np.int64)]
+    chain = TreePolicy(feature, np.arange(2 * n + 1, dtype=float), left, right, np.zeros((2 * n + 1, 3)))
+    path = tmp_path / "chain.json"
+    save_policy(chain, path)
+    text = path.read_text()
+
+    def best(work) -> float:
+        times = []
+        for _ in range(3):
+            start = time.perf_counter()
+            work()
+            times.append(time.perf_counter() - start)
+        return min(times)
+
+    parse = best(lambda: json.loads(text))
+    load = best(lambda: load_policy(path))
+    assert load_policy(path) == chain
+    assert load < 3.0 * parse, (load, parse)
 
 
 @pytest.mark.parametrize(

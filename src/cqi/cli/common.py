@@ -1,5 +1,6 @@
-"""What the command-line commands share: their error type and parser, environments (given or
-recorded in a policy), output paths checked before any work, learners from flags."""
+"""What the command-line commands share: their error type and parser, whole-number flags and
+checked output paths (from :mod:`cqi.cli.basics`, re-exported here), environments (given or
+recorded in a policy), learners from flags."""
 
 from __future__ import annotations
 
@@ -9,45 +10,17 @@ import math
 import re
 import sys
 from collections.abc import Iterable
-from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 import gymnasium as gym
 
+from cqi.cli.basics import OneLineParser, UsageError, at_least, output_dir, output_file  # noqa: F401 (re-exported)
 from cqi.cli.config import TrainConfig, cli_fields, flag
 from cqi.envs.making import EnvChoice
 from cqi.learners.base import TreeLearner, learner_classes
 from cqi.training.records import Evaluation
 
-
-class UsageError(ValueError):
-    """A mistake in how the command was called (a ``ValueError``: ``main`` prints it as one line)."""
-
-
-class OneLineParser(argparse.ArgumentParser):
-    """argparse, with its errors on one line (no usage block): ``cqi train: error: ...``."""
-
-    def error(self, message: str) -> NoReturn:
-        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-
-
 LEARNERS: dict[str, type[TreeLearner]] = learner_classes()
-
-
-def at_least(low: int) -> Any:
-    """An argparse ``type`` for whole numbers >= ``low``."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
-        return value
-
-    parse.__name__ = f"whole number >= {low}"
-    return parse
 
 
 def probability(text: str) -> float:
@@ -71,32 +44,6 @@ def with_flags(message: str, names: Iterable[str]) -> str:
 
 def make_env(env_id: str, max_episode_steps: int = 0) -> gym.Env:
     return EnvChoice(env_id).make(max_episode_steps)
-
-
-# -- outputs, checked before any work -------------------------------------------------------
-def output_file(flag_name: str, path: str, suffixes: tuple[str, ...] = ()) -> Path:
-    """``path`` as a file the command may write: its folder exists, it is not a folder itself,
-    and its suffix is one of ``suffixes`` (when given)."""
-    out = Path(path)
-    if out.is_dir():
-        raise UsageError(f"{flag_name} {path}: is a folder; give a file name")
-    if not out.parent.is_dir():
-        raise UsageError(f"{flag_name} {path}: the folder {out.parent} does not exist; create it first")
-    if suffixes and out.suffix.lower() not in suffixes:
-        raise UsageError(f"{flag_name} {path}: give a file ending in {' or '.join(suffixes)}")
-    return out
-
-
-def output_dir(flag_name: str, path: str) -> Path:
-    """``path`` as a folder the command may write into (made, with its parents, if missing)."""
-    out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise UsageError(f"{flag_name} {path}: is a file, not a folder; give a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise UsageError(f"{flag_name} {path}: cannot make the folder ({e.strerror or e})") from None
-    return out
 
 
 # -- learners -------------------------------------------------------------------------------

@@ -9,50 +9,65 @@ guards the imports too).
 from __future__ import annotations
 
 import contextlib
+import importlib
 import os
 import sys
 from collections.abc import Sequence
 
-from cqi.cli.common import OneLineParser, UsageError
-from cqi.cli.experiment_commands import add_commands as add_experiment_commands
-from cqi.cli.policy_commands import add_commands as add_policy_commands
-from cqi.cli.run_commands import add_commands as add_run_commands
-from cqi.cli.studio_command import add_commands as add_studio_commands
+from cqi.cli.basics import OneLineParser, UsageError
 from cqi.errors import PolicyFormatError
-from cqi.experiments.store import StoreError
 from cqi.version import __version__
 
+# The modules that register the subcommands, in the order --help lists them. A command names only
+# its own module (so that ``cqi show`` does not import the training stack); anything else (no
+# command, --help, a mistyped one) builds the whole parser.
+COMMAND_MODULES = (
+    ("cqi.cli.run_commands", ("train", "eval", "render")),
+    ("cqi.cli.experiment_commands", ("sweep", "reproduce", "results", "tune")),
+    ("cqi.cli.policy_commands", ("show", "edit")),
+    ("cqi.cli.studio_command", ("studio",)),
+)
 
-def build_parser() -> OneLineParser:
+
+def build_parser(command: str | None = None) -> OneLineParser:
+    """The ``cqi`` parser: with every subcommand, or with only the module that registers
+    ``command`` when it is one."""
     parser = OneLineParser(prog="cqi", description="Interpretable decision-tree policies by reinforcement learning.")
     parser.add_argument("--version", action="version", version=f"cqi {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
-    add_run_commands(sub)
-    add_experiment_commands(sub)
-    add_policy_commands(sub)
-    add_studio_commands(sub)
+    own = [module for module, commands in COMMAND_MODULES if command in commands]
+    for module in own or [module for module, _ in COMMAND_MODULES]:
+        importlib.import_module(module).add_commands(sub)
     return parser
 
 
+def user_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions that are the user's to fix, printed as one line: the store's own only when
+    a command has loaded it (else none can have been raised)."""
+    errors: tuple[type[BaseException], ...] = (UsageError, PolicyFormatError, ValueError, OSError, ImportError)
+    store = sys.modules.get("cqi.experiments.store")
+    return (*errors, store.StoreError) if store is not None else errors
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
         try:
-            args = build_parser().parse_args(argv)
+            parser = build_parser(argv[0]) if argv else build_parser()
+            args = parser.parse_args(argv)
         except SystemExit as e:  # --help, --version, or a usage error argparse has printed
             return e.code if isinstance(e.code, int) else 2
         return int(args.run(args))
-    except (UsageError, PolicyFormatError, ValueError, OSError, ImportError, StoreError) as e:
-        if ctrl_c_pressed():
-            return interrupted()
+    except KeyboardInterrupt:
+        return interrupted()
+    except Exception as e:
+        if ctrl_c_pressed():  # an error the Ctrl-C caused: one landing inside numba's compiler can
+            return interrupted()  # leave it unable to finish ("no compiled object yet")
+        if not isinstance(e, user_errors()):
+            raise
         message = " ".join(str(e).split()) or type(e).__name__
         print(f"cqi: error: {message}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        return interrupted()
-    except Exception:
-        if ctrl_c_pressed():  # an error the Ctrl-C caused: one landing inside numba's compiler can
-            return interrupted()  # leave it unable to finish ("no compiled object yet")
-        raise
 
 
 def ctrl_c_pressed() -> bool:

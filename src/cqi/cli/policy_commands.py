@@ -11,7 +11,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from cqi.cli.common import UsageError, at_least, output_file
+from cqi.cli.basics import UsageError, at_least, output_file
 from cqi.envs.making import EnvChoice, choose_env, recorded_env
 from cqi.files import save_figure, write_bytes, write_text
 from cqi.policy.io import load_policy, save_policy

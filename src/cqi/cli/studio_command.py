@@ -13,7 +13,7 @@ import socket
 import sys
 from typing import Any
 
-from cqi.cli.common import UsageError
+from cqi.cli.basics import UsageError
 
 STUDIO_EPILOG = """\
 The page shows the tree (click a node for its test, box of states, Q values and visits), explains

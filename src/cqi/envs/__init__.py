@@ -15,11 +15,14 @@ observation="cartesian")``. Without ``import cqi``, ``gymnasium.make("cqi:cqi/Ro
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import gymnasium as gym
 
-from cqi.envs.robotnav import RobotNavEnv
+if TYPE_CHECKING:
+    from cqi.envs.robotnav import RobotNavEnv
 
-ENTRY_POINT = "cqi.envs.robotnav:RobotNavEnv"
+ENTRY_POINT = "cqi.envs.robotnav:RobotNavEnv"  # (imported by Gymnasium when one is made)
 PRESETS = {
     "cqi/RobotNav-v0": dict(action_set="paper", observation="polar", past_obstacle_flag=False, random_hole=False),
     "cqi/RobotNavA-v0": dict(action_set="authors", observation="polar", past_obstacle_flag=False, random_hole=False),
@@ -35,5 +38,14 @@ def register_envs() -> None:
 
 
 register_envs()
+
+
+def __getattr__(name: str) -> Any:
+    if name == "RobotNavEnv":  # imported when first used: its compiled dynamics load numba
+        from cqi.envs.robotnav import RobotNavEnv
+
+        return RobotNavEnv
+    raise AttributeError(f"module 'cqi.envs' has no attribute {name!r}")
+
 
 __all__ = ["PRESETS", "RobotNavEnv", "register_envs"]

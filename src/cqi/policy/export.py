@@ -120,28 +120,44 @@ def to_text(
     ``|   |   ... |--- (depth 40) x < 0.500``. Trees at most 32 levels deep are unaffected."""
     bar = "|" + " " * spacing
     branch = "|" + "-" * spacing + " "
+    prefixes = [bar * depth + branch for depth in range(MAX_TEXT_INDENT + 1)]
+    # The nodes as plain lists, and each name as labels show it, once (not once per node).
+    feature, left, right = policy.feature.tolist(), policy.children_left.tolist(), policy.children_right.tolist()
+    threshold, action = policy.threshold.tolist(), policy.action.tolist()
+    features = [label_name(name) for name in policy.feature_names]
+    leaves = [f"action: {label_name(name)}" for name in policy.action_names]
+    q = policy.q.tolist() if show_q else None
+    visits = policy.visits.tolist() if show_visits else None
     lines: list[str] = []
-    stack: list[tuple[int, int, str]] = [(0, 0, "node")]
+    stack: list[tuple[int, int, int]] = [(0, 0, NODE)]
     while stack:
         node, depth, kind = stack.pop()
         if depth <= MAX_TEXT_INDENT:
-            prefix = bar * depth + branch
+            prefix = prefixes[depth]
         else:
-            prefix = bar * MAX_TEXT_INDENT + branch + f"(depth {depth}) "
-        if kind == "node" and policy.feature[node] >= 0:
-            stack.append((node, depth, "right"))
-            stack.append((int(policy.children_left[node]), depth + 1, "node"))
-            stack.append((node, depth, "left"))
-        elif kind == "node":
-            label = node_label(
-                policy, node, show_q=show_q, show_visits=show_visits, decimals=decimals, show_id=show_ids
-            )
+            prefix = f"{prefixes[MAX_TEXT_INDENT]}(depth {depth}) "
+        tag = f"[{node}] " if show_ids else ""
+        f = feature[node]
+        if kind == NODE and f >= 0:
+            stack.append((node, depth, RIGHT))
+            stack.append((left[node], depth + 1, NODE))
+            stack.append((node, depth, LEFT))
+        elif kind == NODE:
+            label = tag + leaves[action[node]]
+            if q is not None:
+                label += " q=[" + ", ".join(f"{v:.{decimals}f}" for v in q[node]) + "]"
+            if visits is not None and visits[node] == visits[node]:
+                label += f" visits={visits[node]:.{decimals}f}"
             lines.append(prefix + label)
         else:
-            lines.append(prefix + condition(policy, node, left=kind == "left", decimals=decimals, show_id=show_ids))
-            if kind == "right":
-                stack.append((int(policy.children_right[node]), depth + 1, "node"))
+            op = "<" if kind == LEFT else ">="
+            lines.append(f"{prefix}{tag}{features[f]} {op} {threshold[node]:.{decimals}f}")
+            if kind == RIGHT:
+                stack.append((right[node], depth + 1, NODE))
     return "\n".join(lines) + "\n"
+
+
+NODE, LEFT, RIGHT = 0, 1, 2  # to_text's stack: a node to write, or a branch's left or right test
 
 
 def dot_string(text: str) -> str:

@@ -7,7 +7,9 @@ the format name and version, every type, every id and the tree structure, and ra
 
 from __future__ import annotations
 
+import itertools
 import math
+import operator
 from typing import Any
 
 import numpy as np
@@ -79,7 +81,11 @@ def check_header(data: Any, fmt: str, version: int) -> dict[str, Any]:
 
 def policy_arrays(data: Any) -> dict[str, Any]:
     """The keyword arguments of ``TreePolicy`` that ``to_dict()`` output describes, every part
-    of it validated."""
+    of it validated.
+
+    Well-formed nodes are checked with whole-list operations (:func:`well_formed_arrays`); when
+    that finds anything amiss, the node-by-node check runs instead and names the first problem,
+    so both give the same arrays and the same errors, the first in a fraction of the time."""
     check_header(data, FORMAT, VERSION)
     extra = set(data) - {"format", "version", "feature_names", "action_names", "nodes", "metadata"}
     if extra:
@@ -96,6 +102,116 @@ def policy_arrays(data: Any) -> dict[str, Any]:
     if n > MAX_NODES_IN_FILE:
         raise PolicyFormatError(f"{n} nodes is more than the {MAX_NODES_IN_FILE} this reader accepts")
     n_actions = len(action_names)
+    fast = well_formed_arrays(nodes, len(feature_names), n_actions)
+    if fast is not None:
+        return dict(**fast, feature_names=feature_names, action_names=action_names, metadata=metadata)
+    return dict(
+        **node_by_node_arrays(nodes, len(feature_names), n_actions),
+        feature_names=feature_names,
+        action_names=action_names,
+        metadata=metadata,
+    )
+
+
+# The key sets a well-formed branch or leaf has.
+BRANCH_KEY_SETS = {frozenset(BRANCH_KEYS), frozenset(BRANCH_KEYS | {"visits"})}
+LEAF_KEY_SETS = {frozenset(LEAF_KEYS | extra) for extra in ({"action"}, {"visits"}, {"action", "visits"}, set())}
+INTS, NUMBERS = {int}, {int, float}  # (exactly these types: not bool, which is an int subclass)
+
+
+def _types(values: Any) -> set[type]:
+    return set(map(type, values))
+
+
+def _int64(values: list[int]) -> np.ndarray | None:
+    try:
+        return np.array(values, dtype=np.int64)
+    except OverflowError:  # an int beyond int64: the node-by-node check says where
+        return None
+
+
+def _finite(values: list[Any]) -> np.ndarray | None:
+    try:
+        out = np.array(values, dtype=np.float64)
+    except OverflowError:  # an int beyond the float range
+        return None
+    return out if np.isfinite(out).all() else None
+
+
+def _in_range(values: np.ndarray, high: int) -> bool:
+    return not values.size or (values.min() >= 0 and values.max() < high)
+
+
+def well_formed_arrays(nodes: list[Any], n_features: int, n_actions: int) -> dict[str, np.ndarray] | None:
+    """The arrays of ``nodes`` when every node is well formed, checked list by list (in C, by
+    ``map`` and numpy) rather than node by node; None as soon as anything is not (then
+    :func:`node_by_node_arrays` names it). Accepts exactly what the node-by-node check accepts,
+    and builds the same arrays."""
+    n = len(nodes)
+    if _types(nodes) != {dict}:
+        return None
+    is_branch = list(map(dict.__contains__, nodes, itertools.repeat("feature")))
+    branches = list(itertools.compress(nodes, is_branch))
+    leaves = list(itertools.compress(nodes, map(operator.not_, is_branch)))
+    if len(leaves) != len(branches) + 1:
+        return None
+    if not (set(map(frozenset, branches)) <= BRANCH_KEY_SETS and set(map(frozenset, leaves)) <= LEAF_KEY_SETS):
+        return None
+    columns = list(zip(*map(operator.itemgetter("id", "feature", "left", "right", "threshold"), branches), strict=True))
+    branch_ids, features, lefts, rights, thresholds = columns or ([], [], [], [], [])
+    leaf_ids, qs = list(map(operator.itemgetter("id"), leaves)), list(map(operator.itemgetter("q"), leaves))
+    if not all(_types(column) <= INTS for column in (branch_ids, features, lefts, rights, leaf_ids)):
+        return None
+    if _types(qs) != {list} or set(map(len, qs)) != {n_actions}:
+        return None
+    flat_q = list(itertools.chain.from_iterable(qs))
+    with_action = [node for node in leaves if "action" in node]
+    actions = list(map(operator.itemgetter("action"), with_action))
+    with_visits = [node for node in nodes if "visits" in node]
+    visit_values = list(map(operator.itemgetter("visits"), with_visits))
+    if not (_types(flat_q) <= NUMBERS and _types(thresholds) <= NUMBERS and _types(visit_values) <= NUMBERS):
+        return None
+    if not _types(actions) <= INTS:
+        return None
+    branch_id, feature_of, left_of, right_of = map(_int64, (branch_ids, features, lefts, rights))
+    leaf_id, action_given = _int64(leaf_ids), _int64(actions)
+    threshold_of, q_rows, visit_of = _finite(thresholds), _finite(flat_q), _finite(visit_values)
+    built = (branch_id, feature_of, left_of, right_of, leaf_id, action_given, threshold_of, q_rows, visit_of)
+    if any(a is None for a in built):
+        return None
+    ids = np.concatenate([branch_id, leaf_id])
+    if not _in_range(ids, n) or np.bincount(ids, minlength=n).max() > 1:
+        return None
+    if not (_in_range(feature_of, n_features) and _in_range(left_of, n) and _in_range(right_of, n)):
+        return None
+    if not _in_range(action_given, n_actions):
+        return None
+    q_rows = q_rows.reshape(len(leaves), n_actions)
+    feature = np.full(n, -1, dtype=np.int64)
+    threshold = np.zeros(n)
+    left = np.full(n, -1, dtype=np.int64)
+    right = np.full(n, -1, dtype=np.int64)
+    feature[branch_id], threshold[branch_id] = feature_of, threshold_of
+    left[branch_id], right[branch_id] = left_of, right_of
+    q = np.zeros((n, n_actions))
+    q[leaf_id] = q_rows
+    action = np.full(n, -1, dtype=np.int64)
+    action[leaf_id] = np.argmax(q_rows, axis=1)
+    if with_action:
+        action[list(map(operator.itemgetter("id"), with_action))] = action_given
+    visits = np.full(n, np.nan)
+    if with_visits:
+        visits[list(map(operator.itemgetter("id"), with_visits))] = visit_of
+    return dict(
+        feature=feature, threshold=threshold, children_left=left, children_right=right, q=q, action=action,
+        visits=visits,
+    )  # fmt: skip
+
+
+def node_by_node_arrays(nodes: list[Any], n_features: int, n_actions: int) -> dict[str, np.ndarray]:
+    """The arrays of ``nodes``, each node checked in turn: the first problem is raised as a
+    ``PolicyFormatError`` naming the node and the field."""
+    n = len(nodes)
     feature = np.full(n, -1, dtype=np.int64)
     threshold = np.zeros(n)
     left = np.full(n, -1, dtype=np.int64)
@@ -117,8 +233,8 @@ def policy_arrays(data: Any) -> dict[str, Any]:
             if not keys >= BRANCH_KEYS or keys - BRANCH_KEYS - {"visits"}:
                 raise PolicyFormatError(f"{where}: a branch has exactly keys {sorted(BRANCH_KEYS)} (+ visits)")
             f = _int(node["feature"], f"{where}.feature")
-            if not 0 <= f < len(feature_names):
-                raise PolicyFormatError(f"{where}.feature {shown(f)} out of range for {len(feature_names)} features")
+            if not 0 <= f < n_features:
+                raise PolicyFormatError(f"{where}.feature {shown(f)} out of range for {n_features} features")
             feature[i] = f
             threshold[i] = _float(node["threshold"], f"{where}.threshold")
             for side, arr in (("left", left), ("right", right)):
@@ -150,14 +266,6 @@ def policy_arrays(data: Any) -> dict[str, Any]:
     for i, row in leaf_q.items():
         q[i] = row
     return dict(
-        feature=feature,
-        threshold=threshold,
-        children_left=left,
-        children_right=right,
-        q=q,
-        action=action,
+        feature=feature, threshold=threshold, children_left=left, children_right=right, q=q, action=action,
         visits=visits,
-        feature_names=feature_names,
-        action_names=action_names,
-        metadata=metadata,
-    )
+    )  # fmt: skip

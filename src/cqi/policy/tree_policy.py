@@ -448,6 +448,41 @@ def validate_tree(p: TreePolicy) -> None:
         problem = unsafe_name_problem(names, key)
         if problem is not None:
             raise PolicyFormatError(problem)
+    if not tree_is_sound(p, n_features, n_actions):
+        check_node_by_node(p, n_features, n_actions)
+
+
+def tree_is_sound(p: TreePolicy, n_features: int, n_actions: int) -> bool:
+    """Whether the arrays form one binary tree rooted at node 0, with sound leaves and branches
+    (what :func:`check_node_by_node` checks), in whole-array operations: every node but the root
+    has exactly one parent, and following parents from any node reaches the root (pointer
+    jumping: ``log2(n)`` steps of ``parent = parent[parent]``, so no cycle or orphan survives)."""
+    n = len(p.feature)
+    leaf = p.feature < 0
+    branch = ~leaf
+    if (p.feature[leaf] != -1).any() or (p.children_left[leaf] != -1).any() or (p.children_right[leaf] != -1).any():
+        return False
+    actions = p.action[leaf]
+    if (actions.size and (actions.min() < 0 or actions.max() >= n_actions)) or not np.isfinite(p.q[leaf]).all():
+        return False
+    if (p.feature[branch] >= n_features).any() or not np.isfinite(p.threshold[branch]).all():
+        return False
+    children = np.concatenate([p.children_left[branch], p.children_right[branch]])
+    if children.size and (children.min() < 1 or children.max() >= n):
+        return False
+    if not (np.bincount(children, minlength=n)[1:] == 1).all():  # (node 0 is no child: children are >= 1)
+        return False
+    parent = np.zeros(n, dtype=np.int64)  # the root is its own parent
+    parent[p.children_left[branch]] = np.flatnonzero(branch)
+    parent[p.children_right[branch]] = np.flatnonzero(branch)
+    for _ in range(max(1, int(n).bit_length())):
+        parent = parent[parent]
+    return bool((parent == 0).all())
+
+
+def check_node_by_node(p: TreePolicy, n_features: int, n_actions: int) -> None:
+    """Raise ``PolicyFormatError`` naming the first node at fault (in node order)."""
+    n = len(p.feature)
     parents = np.zeros(n, dtype=np.int64)
     for node in range(n):
         f = p.feature[node]
@@ -486,6 +521,7 @@ def validate_tree(p: TreePolicy) -> None:
         raise PolicyFormatError(
             f"node {int(np.flatnonzero(~seen)[0])} is not reachable from the root (a cycle or orphan)"
         )
+    raise AssertionError("tree_is_sound refused a tree that every node-by-node check accepts")  # pragma: no cover
 
 
 @dataclass(frozen=True)
