@@ -365,3 +365,16 @@ def test_cqi_show_imports_only_what_it_needs(tmp_path):
     for heavy in ("cqi.learners", "cqi.training", "cqi.experiments", "cqi.envs.robotnav", "cqi.envs.compiled",
                   "cqi.plots", "matplotlib", "cqi.cli.run_commands", "cqi.cli.common", "cqi.studio"):  # fmt: skip
         assert not any(m == heavy or m.startswith(heavy + ".") for m in loaded), heavy
+
+
+def test_each_command_parses_its_own_flags_when_only_its_module_is_loaded(tmp_path):
+    """``cqi train`` is built without the other commands' modules: its learner flags come from
+    the learner classes, which must be known however the package was reached (run as a user
+    does, in a fresh process)."""
+    done = subprocess.run([sys.executable, "-m", "cqi", "train", "--help"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    for flag in ("--gamma", "--split-threshold-max", "--history-min-size", "--seed"):
+        assert flag in done.stdout, flag
+    code = "import cqi.policy, sys; from cqi.learners.base import learner_classes; print(sorted(learner_classes()))"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.stdout.strip() == "['cqi', 'pyeatt']", done.stderr
