@@ -174,3 +174,17 @@ def test_action_map_needs_a_robotnav_policy():
     with pytest.raises(ValueError, match="resolution"):
         plot_action_map(cartesian_policy(), resolution=1)
     assert plot_action_map(cartesian_policy(flag=True), resolution=10).axes[0].images  # flag read from the names
+
+
+def test_the_dashed_start_square_is_labelled_where_it_is_drawn():
+    """The action map's dashed square had no legend: it is labelled "start", inside the square."""
+    from matplotlib.patches import Rectangle
+
+    ax = plot_action_map(cartesian_policy(), resolution=20).axes[0]
+    squares = [p for p in ax.patches if isinstance(p, Rectangle) and p.get_linestyle() == "--"]
+    assert len(squares) == 1
+    square = squares[0].get_bbox()
+    starts = [t for t in ax.texts if t.get_text() == "start"]
+    assert len(starts) == 1
+    x, y = starts[0].get_position()
+    assert square.x0 < x < square.x1 and square.y0 < y < square.y1

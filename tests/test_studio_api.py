@@ -7,6 +7,7 @@ from __future__ import annotations
 import base64
 import gc
 import io
+import itertools
 import json
 import queue
 import re
@@ -14,6 +15,7 @@ import socket
 import subprocess
 import sys
 import threading
+import time
 import tracemalloc
 import urllib.error
 import urllib.request
@@ -180,13 +182,13 @@ def test_move_threshold_replace_and_simplify_use_the_policys_editing(client, mai
         ({"edit": "set_action", "node": 12.5, "action": "left"}, 400, ["node must be a node id"]),
         ({"edit": "set_action", "node": True, "action": "left"}, 400, ["node must be a node id"]),
         ({"edit": "set_action", "node": "12", "action": "left"}, 400, ["node must be a node id"]),
-        ({"edit": "set_action", "action": "left"}, 400, ["node must be a node id", "None"]),
-        ({"edit": "set_action", "node": 12}, 400, ["action must be"]),
+        ({"edit": "set_action", "action": "left"}, 400, ["node is missing: give a node id"]),
+        ({"edit": "set_action", "node": 12}, 400, ["action is missing: give an action name or index"]),
         ({"edit": "set_action", "node": 12, "action": "left", "threshold": 1}, 400, ["set_action takes node, action"]),
         ({"edit": "set_threshold", "node": 12, "threshold": 1.0}, 422, ["node 12 is a leaf, not a branch"]),
         ({"edit": "set_threshold", "node": 0, "threshold": "3"}, 400, ["threshold must be a number"]),
-        ({"edit": "set_threshold", "node": 0, "threshold": None}, 400, ["threshold must be a number"]),
-        ({"edit": "set_threshold", "node": 0}, 400, ["threshold must be a number"]),
+        ({"edit": "set_threshold", "node": 0, "threshold": None}, 400, ["threshold is missing: give a number"]),
+        ({"edit": "set_threshold", "node": 0}, 400, ["threshold is missing: give a number"]),
         ({"edit": "replace", "node": 40, "action": "left"}, 422, ["node 40 does not exist"]),
         ({"edit": "simplify", "node": 0}, 400, ["simplify takes no other field"]),
         ({"edit": "delete", "node": 0}, 400, ["edit must be one of set_action, set_threshold, replace, simplify"]),
@@ -197,7 +199,7 @@ def test_move_threshold_replace_and_simplify_use_the_policys_editing(client, mai
     ],
 )
 def test_refused_edits_say_why_and_change_nothing(client, body, status, words):
-    refused(edit(client, **body), status, *words)
+    assert "None" not in refused(edit(client, **body), status, *words)  # (Python's None never shows through)
     state = ok(client.get("/api/state"))
     assert state["revision"] == 0 and len(state["history"]["entries"]) == 1
 
@@ -627,6 +629,154 @@ def test_internal_failures_are_one_line_500s(client, monkeypatch, capsys):
     refused(client.get("/api/state"), 500, "internal error (RuntimeError)")
     err = capsys.readouterr().err
     assert err.strip() == "cqi studio: internal error in /api/state: RuntimeError: boom"
+
+
+# -- large trees ------------------------------------------------------------------------------
+def complete_tree(n_nodes: int) -> cqi.TreePolicy:
+    """A complete binary tree in heap order: node i's children are 2i+1 and 2i+2."""
+    branches = (n_nodes - 1) // 2
+    ids = np.arange(n_nodes)
+    feature = np.where(ids < branches, ids % 4, -1)
+    left = np.where(ids < branches, 2 * ids + 1, -1)
+    right = np.where(ids < branches, 2 * ids + 2, -1)
+    threshold = np.where(ids < branches, 1.0 / (ids + 2), 0.0)
+    q = np.zeros((n_nodes, 3))
+    q[ids, ids % 3] = 1.0
+    visits = np.full(n_nodes, 0.5)
+    names = ["goal_angle", "goal_distance", "hole_angle", "hole_distance"]
+    return cqi.TreePolicy(feature, threshold, left, right, q, visits=visits, feature_names=names,
+                          action_names=["toward", "right", "left"])  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def large_policy(tmp_path_factory):
+    path = tmp_path_factory.mktemp("large") / "large.json"
+    cqi.save_policy(complete_tree(2**16 - 1), path)  # 65,535 nodes
+    return path
+
+
+def path_box(policy, node, low, high):
+    """The box of ``node`` found the slow way: up to the root through every parent, then test by test down."""
+    parent = {}
+    for b in np.flatnonzero(policy.feature >= 0):
+        parent[int(policy.children_left[b])] = parent[int(policy.children_right[b])] = int(b)
+    path = [node]
+    while path[-1] != 0:
+        path.append(parent[path[-1]])
+    path.reverse()
+    lo, hi = np.array(low, dtype=float), np.array(high, dtype=float)
+    for above, below in itertools.pairwise(path):
+        f, t = policy.feature[above], policy.threshold[above]
+        if below == policy.children_left[above]:
+            hi[f] = min(hi[f], t)
+        else:
+            lo[f] = max(lo[f], t)
+    return [[a if np.isfinite(a) else None, b if np.isfinite(b) else None] for a, b in zip(lo, hi, strict=True)]
+
+
+def test_a_large_tree_is_drawn_as_a_window_opened_node_by_node(large_policy):
+    """The whole view of a 200,001-node tree was a 103 MiB reply made in 20 s: above what the page
+    can draw, the state holds the first 1,023 nodes breadth first, says so, and opens any subtree."""
+    client = client_for(large_policy)
+    response = client.get("/api/state")
+    state = ok(response)
+    assert len(response.content) < 2 * 2**20  # (the whole tree: about 20 MiB)
+    view = state["policy"]
+    assert view["n_nodes"] == 2**16 - 1 and view["depth"] == 15 and state["limits"]["max_drawn_nodes"] == 1023
+    window = view["window"]
+    assert not window["complete"] and window["root"] == 0 and window["path"] == [0]
+    ids = [n["id"] for n in view["nodes"]]
+    assert len(ids) == window["shown"] <= 1023 and ids == sorted(ids) and ids[:7] == list(range(7))
+    collapsed = [n for n in view["nodes"] if n.get("collapsed")]
+    assert collapsed and window["collapsed"] == len(collapsed)
+    assert all(n["left"] not in ids and n["size"] == 2 ** (16 - int(np.log2(n["id"] + 1))) - 1 for n in collapsed)
+    hidden = [line for line in view["text"] if line["open"] is not None]
+    assert len(hidden) == 2 * len(collapsed) and "not drawn (open them)" in hidden[0]["text"]
+
+    deep = collapsed[-1]["id"]
+    opened = ok(client.get(f"/api/state?root={deep}"))["policy"]
+    assert (
+        opened["window"]["root"] == deep and opened["window"]["path"][0] == 0 and opened["window"]["path"][-1] == deep
+    )
+    subtree = {n["id"] for n in opened["nodes"]}
+    assert deep in subtree and len(subtree) == collapsed[-1]["size"] <= 1023  # (small enough: all of it)
+    policy = cqi.load_policy(large_policy)
+    low, high = space_bounds(None, None, policy.n_features)
+    nodes = {n["id"]: n for n in opened["nodes"]}
+    for node in (deep, max(subtree)):
+        assert nodes[node]["box"] == path_box(policy, node, low, high)
+    assert nodes[deep]["depth"] == 0 and nodes[deep]["parent"] == (deep - 1) // 2
+    refused(client.get("/api/state?root=65535"), 400, "root must be a node id (0..65534)")
+    refused(client.get("/api/state?root=-1"), 400, "root must be a node id")
+
+
+def test_edits_keep_the_window_they_were_made_in(large_policy):
+    client = client_for(large_policy)
+    leaf = 2**16 - 2
+    root = ((leaf - 1) // 2 - 1) // 2  # its grandparent
+    answer = ok(edit(client, edit="set_action", node=leaf, action="toward", view=root))
+    assert answer["state"]["policy"]["window"]["root"] == root
+    assert {n["id"]: n for n in answer["state"]["policy"]["nodes"]}[leaf]["action_name"] == "toward"
+    back = ok(client.post("/api/undo", json={"view": root}))
+    assert back["state"]["policy"]["window"]["root"] == root
+    assert ok(client.post("/api/redo", json={}))["state"]["policy"]["window"]["root"] == 0
+    replaced = ok(edit(client, edit="replace", node=1, action="left", view=root))  # ids renumbered: the root again
+    assert replaced["state"]["policy"]["window"]["root"] == 0
+
+
+def test_a_whole_small_tree_is_laid_out_as_the_tree_picture(main_policy):
+    from cqi.plots.tree import tree_layout
+
+    policy = cqi.load_policy(main_policy)
+    low, high = space_bounds(None, None, policy.n_features)
+    view = tree_view(policy, low, high)
+    x, y = tree_layout(policy)
+    assert view["window"]["complete"] and [n["x"] for n in view["nodes"]] == x.tolist()
+    assert [n["depth"] for n in view["nodes"]] == (-y).astype(int).tolist()
+    assert not any(n.get("collapsed") for n in view["nodes"])
+    whole = tree_view(complete_tree(2**11 - 1), low, high, limit=4096)  # (a larger limit: the whole tree)
+    assert whole["window"]["complete"] and len(whole["nodes"]) == 2047
+
+
+def test_no_request_holds_up_the_event_loop(main_policy, monkeypatch):
+    """The state of a large tree was made on the event loop: GET / waited 25 s behind it. The
+    studio's work now runs in worker threads: here the state is held until GET / has answered."""
+    app = create_app(main_policy)
+    studio = app.state.studio
+    release = threading.Event()
+    real_state = studio.state
+
+    def slow_state(*args, **kwargs):
+        assert release.wait(30), "GET / never answered while the state was being made"
+        return real_state(*args, **kwargs)
+
+    monkeypatch.setattr(studio, "state", slow_state)
+    from cqi.studio.server import bind, serve
+
+    sock = bind("127.0.0.1", 0)
+    url = f"http://127.0.0.1:{sock.getsockname()[1]}/"
+    server = threading.Thread(target=serve, args=(app, sock), daemon=True)
+    server.start()
+    direct = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+    answers: dict = {}
+
+    def get_state():
+        with direct.open(url + "api/state", timeout=60) as response:
+            answers["state"] = json.load(response)
+
+    waiting = threading.Thread(target=get_state)
+    waiting.start()
+    try:
+        time.sleep(0.5)  # (the state request is being made)
+        start = time.perf_counter()
+        with direct.open(url, timeout=5) as page:
+            assert page.status == 200 and b"cqi studio" in page.read()
+        assert time.perf_counter() - start < 2
+        assert "state" not in answers  # (still held)
+    finally:
+        release.set()
+        waiting.join(60)
+    assert answers["state"]["policy"]["n_nodes"] == 13
 
 
 # -- names that would act ----------------------------------------------------------------------

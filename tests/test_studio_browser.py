@@ -60,7 +60,7 @@ def studio(policy: Path, *extra: str) -> Iterator[str]:
             first = lines.get(timeout=60)
         except queue.Empty:
             pytest.fail("cqi studio printed no URL within 60 s")
-        match = re.search(r"open (http://127\.0\.0\.1:\d+/)", first)
+        match = re.search(r"open (http://127\.0\.0\.1:\d+/(\?token=[\w-]+)?)", first)
         assert match, (first, process.stderr.read() if process.poll() is not None else "")
         yield match.group(1)
     finally:
@@ -129,6 +129,23 @@ def cell(page, which: str, field: str):
     return page.locator(f'#eval-result td[data-which="{which}"][data-field="{field}"]')
 
 
+def boxes_of(page, selector: str) -> list[dict]:
+    """The page boxes (left, top, right, bottom) of the elements ``selector`` names."""
+    return page.eval_on_selector_all(
+        selector,
+        "els => els.map(e => { const r = e.getBoundingClientRect();"
+        " return {left: r.left, top: r.top, right: r.right, bottom: r.bottom, text: e.textContent}; })",
+    )
+
+
+def overlap(a: dict, b: dict, margin: float = 0.0) -> bool:
+    """Whether boxes ``a`` and ``b`` overlap, or come closer than ``margin`` side by side."""
+    return (
+        a["left"] - margin < b["right"] and b["left"] - margin < a["right"]
+        and a["top"] < b["bottom"] and b["top"] < a["bottom"]
+    )  # fmt: skip
+
+
 def test_turn_left_instead_of_right_by_clicking_and_see_what_cqi_eval_says(browser, main_job, tmp_path):
     with studio(main_job) as url:
         page, problems = open_page(browser, url)
@@ -136,6 +153,7 @@ def test_turn_left_instead_of_right_by_clicking_and_see_what_cqi_eval_says(brows
         expect(leaf).to_contain_text("right")
         expect(page.locator("#summary")).to_contain_text("cqi/RobotNavA-v0 (recorded in the policy)")
         expect(page.locator("#tree .node")).to_have_count(13)
+        expect(page.locator("#window-note")).to_be_hidden()  # (13 nodes: the whole tree)
 
         leaf.click()
         expect(page.locator("#node-details h3")).to_have_text("Leaf 12: action right")
@@ -208,13 +226,91 @@ def test_turn_left_instead_of_right_by_clicking_and_see_what_cqi_eval_says(brows
 
         assert not problems, problems
 
-        # A refused edit is said in the page, and changes nothing (the browser logs the 400 itself).
+        # A refused edit is said in the page, and changes nothing (the browser logs the 422 itself).
+        page.locator('#tree [data-node="0"]').click()
+        page.click("#node-details button[type=submit]")  # (the threshold it has)
+        expect(page.locator("#notice")).to_contain_text("Refused: branch 0 already tests at 3.53553")
+        expect(page.locator("#history li")).to_have_count(2)
+        assert problems == [
+            "console: Failed to load resource: the server responded with a status of 422 (Unprocessable Entity)"
+        ]
+        page.close()
+
+
+# -- the tester's findings on the page (issue 16, item 17), each on the README's main job -------
+def test_edge_labels_never_overlap_each_other_nodes_or_ids(browser, main_job):
+    """Under dense branches (#3 and #10) "true" and "false" ran together (4 px apart: "true false");
+    now every two labels side by side are at least 12 px apart."""
+    with studio(main_job) as url:
+        page, problems = open_page(browser, url)
+        expect(page.locator("#tree .node")).to_have_count(13)
+        labels = boxes_of(page, "#tree .edge-label")
+        assert len(labels) == 12 and sorted(b["text"] for b in labels) == ["false"] * 6 + ["true"] * 6
+        for i, a in enumerate(labels):
+            assert not any(overlap(a, b, margin=12) for b in labels[i + 1 :]), a
+        for other in boxes_of(page, "#tree .node .box") + boxes_of(page, "#tree .node .node-id"):
+            assert not any(overlap(label, other) for label in labels), other
+        assert not problems, problems
+        page.close()
+
+
+def test_explained_values_show_every_digit(browser, main_job):
+    """A state's values have 17 significant digits; the explain boxes cut them off."""
+    with studio(main_job) as url:
+        page, problems = open_page(browser, url)
+        page.locator('#tree [data-node="12"]').click()
+        page.click("#explain-node")
+        expect(page.locator("#explanation")).to_contain_text("takes right after 5 tests")
+        inputs = page.locator("#obs-fields input")
+        values = [inputs.nth(i).input_value() for i in range(inputs.count())]
+        assert len(values) == 4 and max(len(v) for v in values) >= 17, values
+        fits = "els => els.map(e => e.scrollWidth <= e.clientWidth)"
+        assert page.eval_on_selector_all("#obs-fields input", fits) == [True] * 4
+        inputs.nth(0).fill("-1.2345678901234567e-308")  # the longest a float64 is written
+        assert page.eval_on_selector_all("#obs-fields input", fits) == [True] * 4
+        assert not problems, problems
+        page.close()
+
+
+def test_the_edits_list_names_the_loaded_file_once(browser, main_job):
+    """It opened with "loaded policy.json: 13 nodes \u2014 13 nodes"."""
+    with studio(main_job) as url:
+        page, problems = open_page(browser, url)
+        expect(page.locator("#history li")).to_have_text(["loaded policy.json \u2014 13 nodes, shown"])
+        assert not problems, problems
+        page.close()
+
+
+def test_an_emptied_threshold_box_is_said_in_words(browser, main_job):
+    """It showed "threshold must be a number, got None": Python's None, in the page."""
+    with studio(main_job) as url:
+        page, problems = open_page(browser, url)
         page.locator('#tree [data-node="0"]').click()
         page.fill("#threshold-input", "")
         page.click("#node-details button[type=submit]")
-        expect(page.locator("#notice")).to_contain_text("Refused: threshold must be a number")
-        expect(page.locator("#history li")).to_have_count(2)
+        expect(page.locator("#notice")).to_have_text(
+            "Refused: enter a number as the new threshold of hole_distance (for example 3.536)"
+        )
+        expect(page.locator("#history li")).to_have_count(1)
+        page.evaluate("fetch('/api/edit', {method: 'POST', headers: {'Content-Type': 'application/json'},"
+                      " body: JSON.stringify({edit: 'set_threshold', node: 0, threshold: null})})"
+                      ".then(r => r.json()).then(d => { window.refusal = d.error; })")  # fmt: skip
+        page.wait_for_function("window.refusal !== undefined")
+        assert page.evaluate("window.refusal") == "threshold is missing: give a number"  # (and from a script)
         assert problems == ["console: Failed to load resource: the server responded with a status of 400 (Bad Request)"]
+        page.close()
+
+
+def test_the_action_maps_say_what_the_dashed_square_is(browser, main_job):
+    with studio(main_job) as url:
+        page, problems = open_page(browser, url)
+        page.fill("#eval-steps", "2000")
+        page.click("#evaluate")
+        expect(page.locator(".map img")).to_have_count(2, timeout=SLOW)
+        expect(page.locator("#map-legend")).to_contain_text(
+            "The dashed square is where episodes start (the robot is placed uniformly in it)"
+        )
+        assert not problems, problems
         page.close()
 
 
@@ -254,4 +350,66 @@ def test_without_an_environment_the_page_says_why_it_cannot_evaluate(browser, tm
         page.click("#explain")
         expect(page.locator("#explanation")).to_contain_text("takes a1 after 1 test")
         assert not problems, problems
+        page.close()
+
+
+def test_a_large_tree_is_a_window_the_person_opens_node_by_node(browser, tmp_path):
+    """Beyond what a page can draw (here 8,191 nodes), the page says so, draws the top of the
+    tree and opens a subtree from its marker; the path above it leads back."""
+    import numpy as np
+
+    n = 2**13 - 1
+    ids = np.arange(n)
+    inner = ids < (n - 1) // 2
+    q = np.zeros((n, 2))
+    q[ids, ids % 2] = 1.0
+    policy = cqi.TreePolicy(
+        np.where(inner, 0, -1), np.where(inner, 1.0 / (ids + 2), 0.0), np.where(inner, 2 * ids + 1, -1),
+        np.where(inner, 2 * ids + 2, -1), q, feature_names=["x"], action_names=["a", "b"],
+    )  # fmt: skip
+    path = tmp_path / "big.json"
+    cqi.save_policy(policy, path)
+    with studio(path) as url:
+        page, problems = open_page(browser, url)
+        note = page.locator("#window-note")
+        expect(note).to_contain_text("This tree has 8,191 nodes, more than the 1,023 this page draws")
+        drawn = page.locator("#tree .node").count()
+        assert 500 < drawn <= 1023
+        # A subtree opens from the marker under its branch (here by keyboard: the drawing is wide) ...
+        top = page.locator('#tree [data-node="0"]').get_attribute("transform").split(",")[1]  # the root's height
+        marker = page.locator("#tree .more").first
+        opened = int(marker.get_attribute("data-open"))
+        marker.focus()
+        page.keyboard.press("Enter")
+        expect(note).to_contain_text(f"under node {opened}")
+        expect(page.locator("#node-details h3")).to_contain_text(f"Branch {opened}:")
+        size = int(2 ** (13 - int(np.log2(opened + 1))) - 1)
+        expect(page.locator("#tree .node")).to_have_count(min(size, 1023))
+        assert page.locator(f'#tree [data-node="{opened}"]').get_attribute("transform").split(",")[1] == top  # on top
+        # ... the path above leads back, and the text form opens one too.
+        note.locator("button", has_text="node 0").click()
+        expect(page.locator("#tree .node")).to_have_count(drawn)
+        if page.locator("#toggle-text").inner_text() == "Show text":  # (a wide tree: the diagram alone first)
+            page.click("#toggle-text")
+        line = page.locator("#text .line.open").last
+        expect(line).to_contain_text("nodes not drawn (open them)")
+        hidden = int(line.get_attribute("data-open"))
+        line.click()
+        expect(note).to_contain_text(f"under node {hidden}")
+        assert not problems, problems
+        page.close()
+
+
+def test_beyond_loopback_the_page_opens_with_its_token(browser, main_job):
+    with studio(main_job, "--host", "0.0.0.0") as url:
+        assert "?token=" in url
+        page, problems = open_page(browser, url)
+        expect(page.locator("#tree .node")).to_have_count(13)
+        assert "token" not in page.url  # (the cookie holds it from now on)
+        page.locator('#tree [data-node="12"]').click()
+        page.click('#node-details button[data-action="left"]')
+        expect(page.locator("#history li")).to_have_count(2)
+        assert not problems, problems
+        anonymous = page.evaluate("fetch('/api/state', {credentials: 'omit'}).then(r => r.status)")
+        assert anonymous == 401
         page.close()

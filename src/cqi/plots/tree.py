@@ -18,6 +18,7 @@ from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from matplotlib import patheffects
 from matplotlib.colors import ListedColormap
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Patch, Rectangle
@@ -182,7 +183,7 @@ def is_robotnav_cartesian(policy: TreePolicy, features: tuple[int, int]) -> bool
 
 
 def _draw_world(ax: Axes, hole: Sequence[float], start: bool = True) -> None:
-    """RobotNav's goal and hole discs (and the dashed start square) over a plot in world coordinates."""
+    """RobotNav's goal and hole discs (and the dashed start square, labelled) over a plot in world coordinates."""
     ax.add_patch(Circle((GOAL_X, GOAL_Y), GOAL_RADIUS, facecolor=GOAL_COLOUR, edgecolor="k", zorder=3))
     ax.add_patch(Circle(tuple(hole), HOLE_RADIUS, facecolor=HOLE_COLOUR, edgecolor="k", zorder=3))
     ax.text(GOAL_X, GOAL_Y, "goal", ha="center", va="center", color="white", fontsize=8, zorder=4)
@@ -190,6 +191,10 @@ def _draw_world(ax: Axes, hole: Sequence[float], start: bool = True) -> None:
     if start:
         square = Rectangle((0, 0), START_HIGH, START_HIGH, fill=False, linestyle="--", edgecolor="k", zorder=3)
         ax.add_patch(square)
+        halo = [patheffects.withStroke(linewidth=2.5, foreground="white")]  # (readable over any action's colour)
+        ax.text(
+            START_HIGH / 2, START_HIGH / 2, "start", ha="center", va="center", fontsize=8, zorder=4, path_effects=halo
+        )
 
 
 def plot_partition(

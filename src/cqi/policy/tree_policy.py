@@ -9,6 +9,8 @@ policy is frozen; after an edit the two may disagree, and ``action`` is what the
 
 from __future__ import annotations
 
+import hashlib
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -178,19 +180,23 @@ class TreePolicy:
         """JSON-ready dict: ``{"format": "cqi.tree", "version": 1, "feature_names",
         "action_names", "nodes"}``; node 0 is the root."""
         nodes: list[dict[str, Any]] = []
+        # (plain lists: a numpy scalar per field would make this several times slower)
+        feature, threshold = self.feature.tolist(), self.threshold.tolist()
+        left, right, action = self.children_left.tolist(), self.children_right.tolist(), self.action.tolist()
+        q, visits, known = self.q.tolist(), self.visits.tolist(), np.isfinite(self.visits).tolist()
         for n in range(self.n_nodes):
-            node: dict[str, Any] = {"id": n}
-            if self.feature[n] >= 0:
-                node.update(
-                    feature=int(self.feature[n]),
-                    threshold=float(self.threshold[n]),
-                    left=int(self.children_left[n]),
-                    right=int(self.children_right[n]),
-                )
+            if feature[n] >= 0:
+                node: dict[str, Any] = {
+                    "id": n,
+                    "feature": feature[n],
+                    "threshold": threshold[n],
+                    "left": left[n],
+                    "right": right[n],
+                }
             else:
-                node.update(q=[float(v) for v in self.q[n]], action=int(self.action[n]))
-            if np.isfinite(self.visits[n]):
-                node["visits"] = float(self.visits[n])
+                node = {"id": n, "q": q[n], "action": action[n]}
+            if known[n]:
+                node["visits"] = visits[n]
             nodes.append(node)
         out: dict[str, Any] = {
             "format": FORMAT,
@@ -411,15 +417,42 @@ class TreePolicy:
     def __repr__(self) -> str:
         return f"TreePolicy(n_nodes={self.n_nodes}, n_features={self.n_features}, n_actions={self.n_actions})"
 
+    def _tree_fields(self) -> tuple[np.ndarray, ...]:
+        """What ``to_dict()`` writes of the nodes, as arrays: tests at branches, Q values and
+        actions at leaves (zeros elsewhere), visits where known (NaN elsewhere)."""
+        branch = self.feature >= 0
+        return (
+            self.feature,
+            np.where(branch, self.threshold, 0.0),
+            np.where(branch, self.children_left, -1),
+            np.where(branch, self.children_right, -1),
+            np.where(branch[:, None], 0.0, self.q),
+            np.where(branch, -1, self.action),
+            np.where(np.isfinite(self.visits), self.visits, np.nan),
+        )
+
+    def digest(self) -> str:
+        """A SHA-256 of the tree and its names (what ``==`` compares): equal policies, equal
+        digests. Linear in the size of the tree, in array operations."""
+        h = hashlib.sha256(json.dumps([self.feature_names, self.action_names]).encode())
+        for array in self._tree_fields():
+            array = array + 0.0 if array.dtype.kind == "f" else array  # (-0.0 == 0.0: one digest)
+            h.update(np.ascontiguousarray(array).tobytes())
+            h.update(str(array.shape).encode())
+        return h.hexdigest()
+
     def __eq__(self, other: object) -> bool:
-        """The same tree: nodes (tests, leaves' actions, Q values, visits) and names. The
-        provenance in ``metadata`` is not compared (``to_dict()`` compares everything)."""
+        """The same tree: nodes (tests, leaves' actions, Q values, visits) and names, as
+        ``to_dict()`` writes them. The provenance in ``metadata`` is not compared."""
         if not isinstance(other, TreePolicy):
             return NotImplemented
-        mine, theirs = self.to_dict(), other.to_dict()
-        mine.pop("metadata", None)
-        theirs.pop("metadata", None)
-        return mine == theirs
+        if self.feature_names != other.feature_names or self.action_names != other.action_names:
+            return False
+        if self.q.shape != other.q.shape or self.feature.shape != other.feature.shape:
+            return False
+        return all(
+            np.array_equal(a, b, equal_nan=True) for a, b in zip(self._tree_fields(), other._tree_fields(), strict=True)
+        )
 
     __hash__ = None  # type: ignore[assignment]
 

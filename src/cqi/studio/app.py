@@ -7,8 +7,10 @@ API (every request body is a JSON object, ``Content-Type: application/json``, at
 :data:`~cqi.studio.validation.MAX_BODY_BYTES`; every refusal is a 4xx ``{"error": "..."}``):
 
 =====================  ====================================================================
-``GET /api/state``     the current tree (nodes, layout, boxes, visit shares, text), the edit
-                       history, the environment and what it offers, limits and defaults
+``GET /api/state``     the current tree (nodes, layout, boxes, visit shares, text; for a tree
+                       above ``MAX_DRAWN_NODES``, or with ``?root=ID``, a window on it: see
+                       :mod:`cqi.studio.views`), the edit history, the environment and what it
+                       offers, limits and defaults
 ``POST /api/edit``     ``{"edit": "set_action", "node": 12, "action": "left"}``;
                        ``"set_threshold"`` with ``"threshold"``; ``"replace"`` (the node's
                        subtree becomes one leaf) with ``"action"``; ``"simplify"``
@@ -24,14 +26,15 @@ API (every request body is a JSON object, ``Content-Type: application/json``, at
 =====================  ====================================================================
 
 Edit, undo, redo and explain take an optional ``"revision"`` (from the state): when the tree has
-changed since (another tab), the request is refused rather than applied to other node ids.
-Evaluations and pictures run one at a time, off the event loop, with capped budgets.
+changed since (another tab), the request is refused rather than applied to other node ids; edit,
+undo and redo an optional ``"view"``, the window's root to draw the new state from. Every
+handler's work runs in a worker thread, never on the event loop (so the page is served whatever
+else runs); evaluations and pictures run one at a time, with capped budgets.
 """
 
 from __future__ import annotations
 
 import functools
-import hashlib
 import hmac
 import ipaddress
 import json
@@ -61,6 +64,7 @@ except ImportError as e:  # the optional extra is missing
 import gymnasium as gym
 import numpy as np
 
+from cqi.core.walks import Walk, path_to
 from cqi.errors import PolicyFormatError
 from cqi.policy.io import load_policy
 from cqi.policy.tree_policy import TreePolicy
@@ -76,8 +80,9 @@ from cqi.studio.validation import (
     node_value,
     number,
     observation,
+    shown,
 )
-from cqi.studio.views import box_centre, explanation_view, node_boxes, tree_view
+from cqi.studio.views import MAX_DRAWN_NODES, box_centre, box_of, explanation_view, tree_view, walk_of
 from cqi.version import __version__
 
 STATIC = Path(__file__).resolve().parent / "static"
@@ -268,21 +273,49 @@ class Studio:
         policy = load_policy(path)
         self.session = StudioSession(policy, source_name=path.name)
         self.env = StudioEnv(policy, env_id)
-        self.lock = threading.Lock()  # the session (edits are quick)
+        self.lock = threading.Lock()  # the session
         self.busy = threading.Lock()  # evaluations and pictures, one at a time
         self.evaluations: OrderedDict[tuple[Any, ...], dict[str, Any]] = OrderedDict()
+        self.walks: OrderedDict[int, tuple[TreePolicy, Walk]] = OrderedDict()  # by id() of a kept policy
         stem = re.sub(r"[^A-Za-z0-9._-]+", "_", path.stem)[:80] or "policy"
         self.download_name = f"{stem}_edited.json"
 
     # -- state ----------------------------------------------------------------------------
-    def state(self) -> dict[str, Any]:
+    def walked(self, policy: TreePolicy) -> Walk:
+        """The compiled walk of ``policy`` (depths, parents, subtree sizes), kept for the last few
+        policies shown (the walk is linear in the tree; the page asks for it at every change)."""
+        key = id(policy)
+        if key in self.walks and self.walks[key][0] is policy:
+            self.walks.move_to_end(key)
+            return self.walks[key][1]
+        result = walk_of(policy)
+        self.walks[key] = (policy, result)  # (the policy is kept with it, so its id is not reused)
+        while len(self.walks) > 4:
+            self.walks.popitem(last=False)
+        return result
+
+    def box(self, policy: TreePolicy, node: int) -> tuple[np.ndarray, np.ndarray]:
+        """The box of states of ``node`` (from the path down to it)."""
+        return box_of(policy, path_to(self.walked(policy).parent, node), self.env.low, self.env.high)
+
+    def view_root(self, value: Any) -> int:
+        """A node id the page asks the view to start from, checked against the current tree."""
+        policy = self.session.current
+        if isinstance(value, str):
+            value = int(value) if value.strip().isdigit() else value
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value < policy.n_nodes:
+            raise ApiError(400, f"root must be a node id (0..{policy.n_nodes - 1}), got {shown(value)}")
+        return value
+
+    def state(self, root: int = 0) -> dict[str, Any]:
+        """What the page shows; the tree drawn from node ``root`` (see :func:`tree_view`)."""
         s, env = self.session, self.env
         current = s.current
         return {
             "revision": s.revision,
             "file": s.source_name,
             "version": __version__,
-            "policy": tree_view(current, env.low, env.high),
+            "policy": tree_view(current, env.low, env.high, root=root, walked=self.walked(current)),
             "original": {"n_nodes": s.original.n_nodes, "n_leaves": s.original.n_leaves},
             "modified": current != s.original,
             "history": {"entries": s.history(), "can_undo": s.can_undo, "can_redo": s.can_redo, "dropped": s.dropped},
@@ -302,6 +335,7 @@ class Studio:
                 "max_steps": MAX_EVAL_STEPS,
                 "max_episode_steps": MAX_EPISODE_STEPS,
                 "max_seed": MAX_SEED,
+                "max_drawn_nodes": MAX_DRAWN_NODES,
             },
             "defaults": DEFAULTS,
             "download_name": self.download_name,
@@ -317,13 +351,34 @@ class Studio:
                     f"{self.session.revision}): reload the page to see the current tree",
                 )
 
-    # -- handlers -------------------------------------------------------------------------
+    def locked(self, work: Callable[[], Response]) -> Callable[[], Response]:
+        def run() -> Response:
+            with self.lock:
+                return work()
+
+        return run
+
+    def kept_root(self, body: dict[str, Any], n_nodes_before: int) -> int:
+        """The view's root after a change: the one the page showed (``"view"``), while the tree
+        keeps its node ids (its size is unchanged); else the root of the tree."""
+        if "view" not in body or self.session.current.n_nodes != n_nodes_before:
+            return 0
+        try:
+            return self.view_root(body["view"])
+        except ApiError:
+            return 0
+
+    # -- handlers: the work runs in worker threads, so that the event loop (and GET /) is never
+    # held up by a large tree; the session lock keeps one change at a time.
     async def get_state(self, request: Request) -> Response:
-        with self.lock:
-            return reply(self.state())
+        def work() -> Response:
+            root = self.view_root(request.query_params["root"]) if "root" in request.query_params else 0
+            return reply(self.state(root))
+
+        return await run_in_threadpool(self.locked(work))
 
     async def edit(self, request: Request) -> Response:
-        body = await json_body(request, ("edit", "node", "action", "threshold", "revision"))
+        body = await json_body(request, ("edit", "node", "action", "threshold", "revision", "view"))
         kind = body.get("edit")
         fields = {
             "set_action": ("node", "action"),
@@ -332,8 +387,9 @@ class Studio:
             "simplify": (),
         }
         if not isinstance(kind, str) or kind not in fields:
-            raise ApiError(400, f"edit must be one of {', '.join(fields)}, got {kind!r:.60}")
-        extra = sorted(set(body) - {"edit", "revision", *fields[kind]})
+            got = "nothing" if kind is None else shown(kind)
+            raise ApiError(400, f"edit must be one of {', '.join(fields)}, got {got}")
+        extra = sorted(set(body) - {"edit", "revision", "view", *fields[kind]})
         if extra:
             raise ApiError(400, f"{kind} takes {', '.join(fields[kind]) or 'no other field'}, not {extra[0]}")
         node = node_value(body) if "node" in fields[kind] else None
@@ -343,28 +399,33 @@ class Studio:
             value = None
         else:
             value = action_value(body)
-        with self.lock:
+
+        def work() -> Response:
             self.check_revision(body)
+            before = self.session.current.n_nodes
             try:
                 message = self.session.apply(Edit(kind, node, value))
             except EditRefused as e:
                 raise ApiError(422, str(e)) from None
             warning = self.threshold_warning(node) if kind == "set_threshold" else None
-            return reply({"message": message, "warning": warning, "state": self.state()})
+            state = self.state(self.kept_root(body, before))
+            return reply({"message": message, "warning": warning, "state": state})
+
+        return await run_in_threadpool(self.locked(work))
 
     def threshold_warning(self, node: int | None) -> str | None:
         """After moving a threshold: which side of the branch no state can reach any more."""
         policy = self.session.current
         if node is None or not 0 <= node < policy.n_nodes or policy.feature[node] < 0:
             return None
-        lows, highs = node_boxes(policy, self.env.low, self.env.high)
+        low, high = self.box(policy, node)
         f, t = int(policy.feature[node]), float(policy.threshold[node])
-        side = "left (true)" if t <= lows[node, f] else "right (false)" if t >= highs[node, f] else None
+        side = "left (true)" if t <= low[f] else "right (false)" if t >= high[f] else None
         if side is None:
             return None
         return (
             f"no state reaches the {side} side of branch {node} any more: {policy.feature_names[f]} lies in "
-            f"[{lows[node, f]:.6g}, {highs[node, f]:.6g}) there. Simplify removes that side."
+            f"[{low[f]:.6g}, {high[f]:.6g}) there. Simplify removes that side."
         )
 
     async def undo(self, request: Request) -> Response:
@@ -374,15 +435,19 @@ class Studio:
         return await self._step(request, back=False)
 
     async def _step(self, request: Request, back: bool) -> Response:
-        body = await json_body(request, ("revision",))
-        with self.lock:
+        body = await json_body(request, ("revision", "view"))
+
+        def work() -> Response:
             self.check_revision(body)
+            before = self.session.current.n_nodes
             try:
                 label = self.session.undo() if back else self.session.redo()
             except EditRefused as e:
                 raise ApiError(409, str(e)) from None
             message = ("undid: " if back else "redid: ") + label
-            return reply({"message": message, "state": self.state()})
+            return reply({"message": message, "state": self.state(self.kept_root(body, before))})
+
+        return await run_in_threadpool(self.locked(work))
 
     async def explain(self, request: Request) -> Response:
         body = await json_body(request, ("observation", "node", "start_seed", "position", "revision"))
@@ -393,13 +458,17 @@ class Studio:
         with self.lock:
             self.check_revision(body)
             policy = self.session.current
+        return await run_in_threadpool(lambda: self.explained(policy, body, source))
+
+    def explained(self, policy: TreePolicy, body: dict[str, Any], source: str) -> Response:
         if source == "observation":
             obs = np.array(observation(body, policy.n_features), dtype=np.float64)
             said = "the observation given"
         elif source == "node":
             node = policy.node_id(node_value(body))
-            lows, highs = node_boxes(policy, self.env.low, self.env.high)
-            centre = box_centre(lows[node], highs[node])
+            with self.lock:
+                low, high = self.box(policy, node)
+            centre = box_centre(low, high)
             if centre is None:
                 raise ApiError(422, f"no state reaches node {node}: its box is empty (simplify removes it)")
             obs, said = centre, f"the middle of node {node}'s box"
@@ -450,8 +519,7 @@ class Studio:
         return reply({**results, "settings": settings, "compiled": self.env.compiled, "revision": revision})
 
     def evaluation(self, policy: TreePolicy, steps: int, epsilon: float, seed: int) -> dict[str, Any]:
-        tree = json.dumps({**policy.to_dict(), "metadata": None}, sort_keys=True).encode()
-        key = (hashlib.sha256(tree).hexdigest(), steps, epsilon, seed)  # (a digest: the cache stays small)
+        key = (policy.digest(), steps, epsilon, seed)
         if key in self.evaluations:
             self.evaluations.move_to_end(key)
             return self.evaluations[key]
@@ -487,9 +555,12 @@ class Studio:
         return reply({**results, "revision": revision})
 
     async def download(self, request: Request) -> Response:
-        with self.lock:
-            policy = self.session.download()
-        text = json.dumps(policy.to_dict(), indent=1) + "\n"
+        def work() -> str:
+            with self.lock:
+                policy = self.session.download()
+            return json.dumps(policy.to_dict(), indent=1) + "\n"
+
+        text = await run_in_threadpool(work)
         return Response(
             text,
             media_type="application/json",

@@ -224,8 +224,10 @@ class StudioSession:
         """The current policy as it is saved: its metadata is the original's provenance with
         the edits appended, plus ``metadata["studio"]`` naming the file it was edited from."""
         metadata = copy.deepcopy(self.original.metadata)
-        edits = self.edits()
+        edits = copy.deepcopy(self.edits())
         if edits:
             metadata["edits"] = edits
         metadata["studio"] = {"edited_from": self.source_name, "edits": len(edits)}
-        return TreePolicy.from_dict({**self.current.to_dict(), "metadata": metadata})
+        out = bare(self.current)  # (the same valid tree: nothing to check again)
+        out.metadata = metadata
+        return out

@@ -87,6 +87,8 @@ def number(
     """Field ``name``: a finite number in ``[low, high]``."""
     value = body.get(name, default)
     where = f" in [{low:g}, {high:g}]" if math.isfinite(low) or math.isfinite(high) else ""
+    if value is None:  # (absent, or JSON's null: an emptied box)
+        raise ApiError(400, f"{name} is missing: give a number{where}")
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise ApiError(400, f"{name} must be a number{where}, got {shown(value)}")
     out = float(value)
@@ -99,6 +101,8 @@ def action_value(body: dict[str, Any], name: str = "action") -> int | str:
     """Field ``name``: an action, by index (a whole number) or by name (a string); the policy
     checks which actions exist."""
     value = body.get(name)
+    if value is None:
+        raise ApiError(400, f"{name} is missing: give an action name or index")
     if isinstance(value, str) and len(value) <= 1000:
         return value
     if isinstance(value, int) and not isinstance(value, bool):
@@ -109,6 +113,8 @@ def action_value(body: dict[str, Any], name: str = "action") -> int | str:
 def node_value(body: dict[str, Any], name: str = "node") -> int:
     """Field ``name``: a node id (a whole number; the policy checks that it exists)."""
     value = body.get(name)
+    if value is None:
+        raise ApiError(400, f"{name} is missing: give a node id (a whole number)")
     if isinstance(value, bool) or not isinstance(value, int):
         raise ApiError(400, f"{name} must be a node id (a whole number), got {shown(value)}")
     return value
@@ -117,6 +123,8 @@ def node_value(body: dict[str, Any], name: str = "node") -> int:
 def observation(body: dict[str, Any], n_features: int, name: str = "observation") -> list[float]:
     """Field ``name``: a list of ``n_features`` finite numbers."""
     value = body.get(name)
+    if value is None:
+        raise ApiError(400, f"{name} is missing: give a list of {n_features} numbers (one per feature)")
     if not isinstance(value, list) or len(value) != n_features:
         raise ApiError(400, f"{name} must be a list of {n_features} numbers (one per feature), got {shown(value)}")
     out = []

@@ -1,20 +1,31 @@
 """What the page draws, computed from a TreePolicy: nodes with their layout, boxes, visit shares
-and labels, and the text form line by line (JSON-ready: no NaN or infinity, ``None`` instead)."""
+and labels, and the text form line by line (JSON-ready: no NaN or infinity, ``None`` instead).
+
+A page cannot usefully draw a tree of more than :data:`MAX_DRAWN_NODES` nodes (nor a browser
+hold the reply for a million). For a larger tree, or when the person opens a subtree, the view is
+a *window*: the subtree under one node, breadth first, up to that many nodes; a branch whose
+children did not fit is marked ``collapsed`` with the size of its subtree, to be opened in turn.
+Every part is computed from the window and the path down to it (compiled walks of the whole tree,
+:mod:`cqi.core.walks`, give depths, parents and subtree sizes), so the view of a million-node
+tree costs what the view of a small one does."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
+from collections import deque
 from typing import Any
 
 import numpy as np
 
-from cqi.plots.tree import tree_layout
-from cqi.policy.export import ACTION_COLOURS, action_colour, node_label, preorder
+from cqi.core.walks import Walk, path_to, walk
+from cqi.policy.export import ACTION_COLOURS, action_colour, condition, node_label
 from cqi.policy.tree_policy import TreePolicy
 
 UNBOUNDED = 1e30  # a bound at least this large (float32's max, 3.4e38, in Gymnasium spaces) is no bound
 LINE_ID = re.compile(r"\[(\d+)\]")
+MAX_DRAWN_NODES = 1023  # nodes the page draws at once (at most 512 leaves across), and lists as text
 
 
 def finite(x: float) -> float | None:
@@ -32,35 +43,30 @@ def space_bounds(low: Any, high: Any, n_features: int) -> tuple[np.ndarray, np.n
     return lo, hi
 
 
-def node_boxes(policy: TreePolicy, low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The box of states each node covers, ``lo <= x < hi`` per feature (shape ``(n_nodes,
-    n_features)`` each): the root's is the observation space's, and each branch tightens
-    ``x[f] < threshold`` on its left and ``x[f] >= threshold`` on its right."""
-    lows = np.empty((policy.n_nodes, policy.n_features))
-    highs = np.empty((policy.n_nodes, policy.n_features))
-    lows[0], highs[0] = low, high
-    for node in preorder(policy):
-        f = policy.feature[node]
-        if f < 0:
-            continue
-        t = policy.threshold[node]
-        left, right = policy.children_left[node], policy.children_right[node]
-        lows[left], highs[left] = lows[node], highs[node]
-        lows[right], highs[right] = lows[node], highs[node]
-        highs[left, f] = min(highs[node, f], t)
-        lows[right, f] = max(lows[node, f], t)
-    return lows, highs
+def walk_of(policy: TreePolicy) -> Walk:
+    """Depths, parents and subtree sizes of every node of ``policy`` (compiled)."""
+    return walk(policy.feature, policy.children_left, policy.children_right)
 
 
-def visit_shares(policy: TreePolicy) -> np.ndarray:
-    """Each node's share of all visits: the product of the relative visit frequencies from the
-    root down (the root's share is 1); NaN where a frequency on the way is unknown."""
-    share = np.full(policy.n_nodes, np.nan)
-    share[0] = 1.0
-    for node in preorder(policy):
-        if policy.feature[node] >= 0:
-            for child in (policy.children_left[node], policy.children_right[node]):
-                share[child] = share[node] * policy.visits[child]
+def box_of(policy: TreePolicy, path: list[int], low: np.ndarray, high: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The box of states (``lo <= x < hi`` per feature) of the last node of ``path`` (node ids
+    from the root down): the observation space's, tightened by each test on the way."""
+    lo, hi = np.array(low, dtype=np.float64), np.array(high, dtype=np.float64)
+    for node, child in itertools.pairwise(path):
+        f, t = int(policy.feature[node]), float(policy.threshold[node])
+        if child == policy.children_left[node]:
+            hi[f] = min(hi[f], t)
+        else:
+            lo[f] = max(lo[f], t)
+    return lo, hi
+
+
+def share_of(policy: TreePolicy, path: list[int]) -> float:
+    """The share of all visits that reach the last node of ``path``: the product of the relative
+    visit frequencies below the root (NaN where one is unknown)."""
+    share = 1.0
+    for node in path[1:]:
+        share *= float(policy.visits[node])
     return share
 
 
@@ -83,34 +89,132 @@ def text_lines(policy: TreePolicy) -> list[dict[str, Any]]:
     out = []
     for line in policy.to_text(show_ids=True).splitlines():
         match = LINE_ID.search(line)
-        out.append({"text": line, "node": int(match.group(1)) if match else None})
+        out.append({"text": line, "node": int(match.group(1)) if match else None, "open": None})
     return out
 
 
-def tree_view(policy: TreePolicy, low: np.ndarray, high: np.ndarray) -> dict[str, Any]:
-    """Everything the page needs to draw, read and edit ``policy``."""
-    x, y = tree_layout(policy)
-    lows, highs = node_boxes(policy, low, high)
-    shares = visit_shares(policy)
-    sizes = subtree_sizes(policy)
-    parent = np.full(policy.n_nodes, -1)
-    for node in range(policy.n_nodes):
+def window_of(policy: TreePolicy, root: int, limit: int) -> list[int]:
+    """The nodes of ``root``'s subtree breadth first, at most ``limit`` of them; a branch's two
+    children come in together or not at all."""
+    ids = [root]
+    queue = deque([root])
+    while queue and len(ids) + 2 <= limit:
+        node = queue.popleft()
         if policy.feature[node] >= 0:
-            parent[policy.children_left[node]] = parent[policy.children_right[node]] = node
+            children = (int(policy.children_left[node]), int(policy.children_right[node]))
+            ids += children
+            queue += children
+    return ids
+
+
+def window_layout(policy: TreePolicy, root: int, shown: set[int]) -> tuple[dict[int, float], dict[int, int], list[int]]:
+    """x (leaves one unit apart, left to right, a collapsed branch taking two; a branch centred over
+    its children) and depth below ``root`` of every node of the window, and the window's nodes in
+    reading order (as ``cqi.plots.tree.tree_layout`` lays out a whole tree)."""
+    x: dict[int, float] = {}
+    depth = {root: 0}
+    order = []
+    stack = [root]
+    next_leaf = 0
+    while stack:
+        node = stack.pop()
+        order.append(node)
+        left, right = int(policy.children_left[node]), int(policy.children_right[node])
+        if policy.feature[node] >= 0 and left in shown:
+            depth[left] = depth[right] = depth[node] + 1
+            stack += [right, left]
+        elif policy.feature[node] >= 0:  # collapsed: drawn as a branch, which is as wide as two leaves
+            x[node] = next_leaf + 0.5
+            next_leaf += 2
+        else:
+            x[node] = next_leaf
+            next_leaf += 1
+    for node in reversed(order):  # children before parents
+        if node not in x:
+            x[node] = (x[int(policy.children_left[node])] + x[int(policy.children_right[node])]) / 2
+    return x, depth, order
+
+
+def window_text(policy: TreePolicy, root: int, shown: set[int], sizes: np.ndarray) -> list[dict[str, Any]]:
+    """The text form of the window (as ``to_text(show_ids=True)`` writes a whole tree, indented
+    from ``root``): under a collapsed branch, one line for each child saying how many nodes its
+    subtree holds, which opens it."""
+    bar, branch = "|   ", "|--- "
+    lines: list[dict[str, Any]] = []
+    stack: list[tuple[int, int, str]] = [(root, 0, "node")]
+    while stack:
+        node, depth, kind = stack.pop()
+        prefix = bar * min(depth, 32) + branch + (f"(depth {depth}) " if depth > 32 else "")
+        if kind == "hidden":
+            size = int(sizes[node])
+            text = f"{prefix}[{node}] \u2026 {size} node{'s' if size > 1 else ''} not drawn (open them)"
+            lines.append({"text": text, "node": None, "open": node})
+        elif kind == "node" and policy.feature[node] >= 0:
+            left, right = int(policy.children_left[node]), int(policy.children_right[node])
+            inner = "node" if left in shown else "hidden"
+            stack += [
+                (right, depth + 1, inner),
+                (node, depth, "right"),
+                (left, depth + 1, inner),
+                (node, depth, "left"),
+            ]
+        elif kind == "node":
+            lines.append({"text": prefix + node_label(policy, node, show_id=True), "node": node, "open": None})
+        else:
+            label = condition(policy, node, left=kind == "left", show_id=True)
+            lines.append({"text": prefix + label, "node": node, "open": None})
+    return lines
+
+
+def tree_view(
+    policy: TreePolicy,
+    low: np.ndarray,
+    high: np.ndarray,
+    *,
+    root: int = 0,
+    limit: int = MAX_DRAWN_NODES,
+    walked: Walk | None = None,
+) -> dict[str, Any]:
+    """Everything the page needs to draw, read and edit ``policy``: the whole tree when it has
+    at most ``limit`` nodes and ``root`` is 0, else the window under ``root`` (see the module
+    docstring). ``walked``: :func:`walk_of` the policy, when already known."""
+    w = walked if walked is not None else walk_of(policy)
+    ids = window_of(policy, root, limit)
+    shown = set(ids)
+    complete = root == 0 and len(ids) == policy.n_nodes
+    x, depth, order = window_layout(policy, root, shown)
+    path = path_to(w.parent, root)
+    lo, hi = box_of(policy, path, low, high)
+    boxes = {root: (lo, hi)}
+    shares = {root: share_of(policy, path)}
+    for node in order:  # parents before children
+        if policy.feature[node] < 0 or int(policy.children_left[node]) not in shown:
+            continue
+        f, t = int(policy.feature[node]), float(policy.threshold[node])
+        left, right = int(policy.children_left[node]), int(policy.children_right[node])
+        (node_lo, node_hi), share = boxes[node], shares[node]
+        left_hi, right_lo = node_hi.copy(), node_lo.copy()
+        left_hi[f] = min(node_hi[f], t)
+        right_lo[f] = max(node_lo[f], t)
+        boxes[left], boxes[right] = (node_lo, left_hi), (right_lo, node_hi)
+        shares[left] = share * float(policy.visits[left])
+        shares[right] = share * float(policy.visits[right])
     nodes = []
-    for node in range(policy.n_nodes):
+    for node in sorted(ids):
         leaf = bool(policy.feature[node] < 0)
+        node_lo, node_hi = boxes[node]
+        parent = int(w.parent[node])
         entry: dict[str, Any] = {
             "id": node,
             "leaf": leaf,
             "x": float(x[node]),
-            "depth": int(-y[node]),
-            "parent": int(parent[node]) if parent[node] >= 0 else None,
+            "depth": depth[node],
+            "parent": parent if parent >= 0 else None,
             "label": node_label(policy, node),
             "visits": finite(policy.visits[node]),
             "share": finite(shares[node]),
-            "box": [[finite(lo), finite(hi)] for lo, hi in zip(lows[node], highs[node], strict=True)],
-            "empty": bool((lows[node] >= highs[node]).any()),
+            "box": [[finite(a), finite(b)] for a, b in zip(node_lo, node_hi, strict=True)],
+            "empty": bool((node_lo >= node_hi).any()),
         }
         if leaf:
             a = int(policy.action[node])
@@ -130,29 +234,30 @@ def tree_view(policy: TreePolicy, low: np.ndarray, high: np.ndarray) -> dict[str
                 threshold=float(policy.threshold[node]),
                 left=int(policy.children_left[node]),
                 right=int(policy.children_right[node]),
-                size=int(sizes[node]),
+                size=int(w.sizes[node]),
+                collapsed=int(policy.children_left[node]) not in shown,
             )
         nodes.append(entry)
     return {
         "n_nodes": policy.n_nodes,
         "n_leaves": policy.n_leaves,
-        "depth": policy.depth,
+        "depth": int(w.depth.max()),
         "feature_names": list(policy.feature_names),
         "action_names": list(policy.action_names),
         "colours": [ACTION_COLOURS[a % len(ACTION_COLOURS)] for a in range(policy.n_actions)],
-        "visits_known": bool(np.isfinite(shares).all()),
+        "visits_known": bool(np.isfinite(policy.visits[1:]).all()),
+        "space": [[finite(a), finite(b)] for a, b in zip(low, high, strict=True)],
+        "window": {
+            "complete": complete,
+            "root": root,
+            "path": path,
+            "shown": len(ids),
+            "limit": limit,
+            "collapsed": sum(1 for n in nodes if n.get("collapsed")),
+        },
         "nodes": nodes,
-        "text": text_lines(policy),
+        "text": text_lines(policy) if complete else window_text(policy, root, shown, w.sizes),
     }
-
-
-def subtree_sizes(policy: TreePolicy) -> np.ndarray:
-    """The number of nodes under each node, itself included."""
-    sizes = np.ones(policy.n_nodes, dtype=np.int64)
-    for node in reversed(preorder(policy)):  # children before parents
-        if policy.feature[node] >= 0:
-            sizes[node] += sizes[policy.children_left[node]] + sizes[policy.children_right[node]]
-    return sizes
 
 
 def explanation_view(policy: TreePolicy, observation: np.ndarray) -> dict[str, Any]:

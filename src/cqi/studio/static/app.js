@@ -24,6 +24,8 @@ let busy = false;
 let animate = true; // episodes: animated, or their last frames (RobotNav: the whole path)
 let G = null; // the drawing's geometry: box widths and the distance between leaves (unit)
 let measurer = null;
+let index = new Map(); // the drawn nodes by id (a large tree is drawn from one node: a window)
+let viewRoot = 0; // the node the drawing starts from
 
 // -- talking to the studio ------------------------------------------------------------------
 async function api(path, body) {
@@ -118,6 +120,10 @@ function swatch(colour) {
   return box;
 }
 
+function nodeOf(id) {
+  return index.get(id);
+}
+
 function actionName(a) {
   return S.policy.action_names[a];
 }
@@ -127,9 +133,19 @@ function colourOf(a) {
 }
 
 // -- state ----------------------------------------------------------------------------------
-async function load() {
+async function load(root = 0) {
   try {
-    setState(await api("/api/state"));
+    setState(await api(root ? `/api/state?root=${root}` : "/api/state"));
+  } catch (e) {
+    notice(e.message, "error");
+  }
+}
+
+async function openSubtree(root, then = null) {
+  // A large tree is drawn from one node at a time: draw it from `root` (and select `then`).
+  try {
+    setState(await api(`/api/state?root=${root}`));
+    if (then !== null && index.has(then)) select(then);
   } catch (e) {
     notice(e.message, "error");
   }
@@ -138,12 +154,15 @@ async function load() {
 function setState(state, { keepSelection = false } = {}) {
   const before = S;
   S = state;
-  const nodes = S.policy.nodes;
-  if (!keepSelection || selected === null || selected >= nodes.length) selected = null;
+  index = new Map(S.policy.nodes.map((n) => [n.id, n]));
+  const moved = before && before.policy.window.root !== S.policy.window.root;
+  viewRoot = S.policy.window.root;
+  if (!keepSelection || selected === null || !index.has(selected)) selected = null;
   if (!before) initForms();
   renderSummary();
   renderLegend();
-  renderTree(!before || before.policy.n_nodes !== S.policy.n_nodes || before.policy.depth !== S.policy.depth);
+  renderWindow();
+  renderTree(!before || moved || before.policy.n_nodes !== S.policy.n_nodes || before.policy.depth !== S.policy.depth);
   if (!before && $("tree-box").clientWidth < 0.7 * content.w) showText(false); // a big tree: the diagram first
   renderText();
   renderNode();
@@ -165,6 +184,27 @@ function renderSummary() {
   $("redo").disabled = !S.history.can_redo;
   $("download").setAttribute("download", S.download_name);
   $("download").title = `Save ${S.download_name}: the policy as the package's JSON, its edits listed in its metadata`;
+}
+
+function renderWindow() {
+  // Above what the page can draw, say so: the drawing is a window on the tree, opened node by node.
+  const w = S.policy.window;
+  const box = $("window-note");
+  if (w.complete) { box.hidden = true; box.replaceChildren(); return; }
+  const parts = [];
+  const big = S.policy.n_nodes > S.limits.max_drawn_nodes;
+  parts.push(el("strong", {}, big
+    ? `This tree has ${S.policy.n_nodes.toLocaleString("en")} nodes, more than the ${S.limits.max_drawn_nodes.toLocaleString("en")} this page draws. `
+    : "Part of the tree: "));
+  parts.push(`Shown: the first ${w.shown.toLocaleString("en")} nodes under node ${w.root} (breadth first); `
+    + "\u25b8 marks a branch with more below: click \u25b8 (or its line in the text) to open it.");
+  if (w.path.length > 1) {
+    parts.push(el("br"), "From the root: ",
+      ...w.path.flatMap((id, i) => [i ? " \u2192 " : "",
+        id === w.root ? `${id}` : el("button", { type: "button", class: "link", onclick: () => openSubtree(id) }, `node ${id}`)]));
+  }
+  box.replaceChildren(...parts);
+  box.hidden = false;
 }
 
 function renderLegend() {
@@ -224,24 +264,36 @@ function renderTree(refit) {
   const edges = svg("g", { class: "edges" });
   const labels = svg("g", { class: "edge-labels" });
   const boxes = svg("g", { class: "nodes" });
+  const labelFont = `10px ${SANS}`;
+  const widths = { true: textWidth("true", labelFont), false: textWidth("false", labelFont) };
   for (const node of nodes) {
-    if (node.leaf) continue;
+    if (node.leaf || node.collapsed) continue;
     const from = position(node);
-    for (const [childId, label] of [[node.left, "true"], [node.right, "false"]]) {
-      const child = nodes[childId];
+    const kids = [[nodeOf(node.left), "true"], [nodeOf(node.right), "false"]];
+    // Both labels at the same point of their edges, 40% of the way down, centred on them; where the
+    // two edges are still too close there for "true" and "false" side by side (a dense subtree),
+    // each on the outer side of its own edge instead, so that they never read as one phrase.
+    const t = 0.4, along = 3 * (1 - t) * t * t + t * t * t;
+    const spread = position(kids[1][0]).x - position(kids[0][0]).x;
+    const dense = spread * along < (widths.true + widths.false) / 2 + 16;
+    for (const [child, label] of kids) {
       const to = position(child);
       const y0 = from.y + BRANCH_H / 2, y1 = to.y - (child.leaf ? LEAF_H : BRANCH_H) / 2 - 1;
       const mid = (y0 + y1) / 2;
-      const hot = onPath.has(node.id) && onPath.has(childId);
+      const hot = onPath.has(node.id) && onPath.has(child.id);
       edges.append(svg("path", {
         d: `M${from.x},${y0} C${from.x},${mid} ${to.x},${mid} ${to.x},${y1}`,
         class: hot ? "edge on-path" : "edge",
         "stroke-width": edgeWidth(child).toFixed(2),
       }));
-      // On the edge, 40% of the way down (clear of the child's id; siblings' labels stay apart), over a halo.
-      const t = 0.4, along = 3 * (1 - t) * t * t + t * t * t;
       const ly = y0 + (mid - y0) * 3 * (1 - t) * t + (y1 - y0) * t * t * t;
-      labels.append(svg("text", { x: from.x + (to.x - from.x) * along, y: ly + 3.5, class: "edge-label", text: label }));
+      const lx = from.x + (to.x - from.x) * along;
+      const side = label === "true" ? -1 : 1; // the left edge's label to its left, the right one's to its right
+      const offset = dense ? side * (edgeWidth(child) / 2 + 4) : 0;
+      labels.append(svg("text", {
+        x: lx + offset, y: ly + 3.5, text: label,
+        class: dense ? `edge-label ${side < 0 ? "outer-left" : "outer-right"}` : "edge-label",
+      }));
     }
   }
   for (const node of nodes) boxes.append(drawNode(node, onPath));
@@ -282,7 +334,8 @@ function drawNode(node, onPath) {
   if (node.leaf) box.setAttribute("fill", node.colour);
   g.append(box);
   // The id on the corner away from the incoming edge (a left child's edge comes from the right).
-  const leftChild = node.parent === null || S.policy.nodes[node.parent].left === node.id;
+  const parent = node.parent === null ? null : nodeOf(node.parent);
+  const leftChild = parent === undefined || parent === null || parent.left === node.id;
   g.append(svg("text", {
     class: leftChild ? "node-id at-start" : "node-id at-end", x: leftChild ? -w / 2 + 1 : w / 2 - 1, y: -h / 2 - 9,
     text: `#${node.id}`,
@@ -298,6 +351,17 @@ function drawNode(node, onPath) {
   } else {
     g.append(svg("text", { class: "feature", x: 0, y: -3.5, text: node.feature_name, dataset: { fit: w - 8 } }));
     g.append(svg("text", { class: "threshold", x: 0, y: 12, text: `< ${fmt(node.threshold)}` }));
+    if (node.collapsed) {
+      // Its subtree is not drawn: a marker under it opens it.
+      const more = svg("g", { class: "more", dataset: { open: node.id }, role: "button", tabindex: "0",
+        "aria-label": `open the subtree of node ${node.id} (${node.size} nodes)` });
+      more.append(svg("title", { text: `open the subtree under node ${node.id}: ${node.size} nodes` }));
+      more.append(svg("text", { x: 0, y: h / 2 + 16, text: `\u25b8 ${node.size.toLocaleString("en")} nodes` }));
+      const open = (event) => { event.stopPropagation(); openSubtree(node.id, node.id); };
+      more.addEventListener("click", open);
+      more.addEventListener("keydown", (event) => { if (event.key === "Enter" || event.key === " ") open(event); });
+      g.append(more);
+    }
   }
   g.addEventListener("click", () => select(node.id));
   g.addEventListener("keydown", (event) => {
@@ -414,10 +478,12 @@ function renderText() {
   const onPath = pathSet();
   const lines = S.policy.text.map((line) => {
     const classes = ["line"];
-    if (line.node === selected) classes.push("sel");
+    if (line.node !== null && line.node === selected) classes.push("sel");
     if (line.node !== null && onPath.has(line.node)) classes.push("path");
-    const span = el("span", { class: classes.join(" "), dataset: { node: line.node ?? "" } }, line.text);
-    if (line.node !== null) span.addEventListener("click", () => select(line.node));
+    if (line.open !== null) classes.push("open");
+    const span = el("span", { class: classes.join(" "), dataset: { node: line.node ?? "", open: line.open ?? "" } }, line.text);
+    if (line.open !== null) span.addEventListener("click", () => openSubtree(line.open, line.open));
+    else if (line.node !== null) span.addEventListener("click", () => select(line.node));
     return span;
   });
   $("text").replaceChildren(...lines.flatMap((span) => [span, "\n"]));
@@ -425,6 +491,7 @@ function renderText() {
 
 // -- the selected node ----------------------------------------------------------------------
 function select(id) {
+  if (!index.has(id)) { openSubtree(id, id); return; } // not drawn: draw the tree from it
   selected = id;
   renderTree(false);
   renderText();
@@ -435,8 +502,8 @@ function select(id) {
 
 function pathTo(id) {
   const out = [];
-  for (let n = id; n !== null; n = S.policy.nodes[n].parent) out.unshift(n);
-  return out;
+  for (let n = id; n !== null && index.has(n) && n !== viewRoot; n = nodeOf(n).parent) out.unshift(n);
+  return [...S.policy.window.path, ...out]; // (the path from the root down to the drawing's first node)
 }
 
 function nodeButton(id) {
@@ -444,7 +511,7 @@ function nodeButton(id) {
 }
 
 function boxTable(node) {
-  const root = S.policy.nodes[0].box;
+  const root = S.policy.space;
   const rows = S.policy.feature_names.map((name, f) => {
     const [lo, hi] = node.box[f];
     const narrowed = lo !== root[f][0] || hi !== root[f][1];
@@ -487,7 +554,7 @@ function renderNode() {
     box.replaceChildren(el("p", { class: "muted" }, "Click a node in the tree (or a line of the text) to see it and edit it."));
     return;
   }
-  const node = S.policy.nodes[selected];
+  const node = nodeOf(selected);
   const parts = [];
   const path = pathTo(node.id);
   if (node.leaf) {
@@ -496,6 +563,10 @@ function renderNode() {
     parts.push(el("h3", {}, `Branch ${node.id}: ${node.feature_name} < ${fmt(node.threshold)}`));
     parts.push(el("p", {}, "true \u2192 ", nodeButton(node.left), ", false \u2192 ", nodeButton(node.right),
       `; ${node.size} nodes below and including it`));
+    if (node.collapsed) {
+      parts.push(el("p", {}, el("button", { type: "button", id: "open-subtree", onclick: () => openSubtree(node.id, node.id) },
+        `\u25b8 Open its subtree (${node.size.toLocaleString("en")} nodes)`)));
+    }
   }
   parts.push(el("p", { class: "path-line" }, "Path: ",
     path.flatMap((id, i) => (i ? [" \u2192 ", id === node.id ? `${id}` : nodeButton(id)] : [id === node.id ? `${id}` : nodeButton(id)]))));
@@ -521,6 +592,10 @@ function renderNode() {
     const form = el("form", { class: "inline-form", onsubmit: (event) => {
       event.preventDefault();
       const value = input.value.trim() === "" ? null : Number(input.value);
+      if (value === null || !Number.isFinite(value)) {
+        notice(`enter a number as the new threshold of ${node.feature_name} (for example ${fmt(node.threshold)})`, "error");
+        return;
+      }
       edit({ edit: "set_threshold", node: node.id, threshold: value });
     } }, el("label", { for: "threshold-input" }, `${node.feature_name} <`), input, el("button", { type: "submit" }, "Move threshold"));
     parts.push(el("div", { class: "edit-box" }, el("h4", {}, "Move the threshold"), form,
@@ -533,7 +608,7 @@ function renderNode() {
 
 // -- editing --------------------------------------------------------------------------------
 async function edit(body) {
-  await change("/api/edit", { ...body, revision: S.revision }, body.node);
+  await change("/api/edit", { ...body, revision: S.revision, view: viewRoot }, body.node);
 }
 
 async function change(path, body, node) {
@@ -543,7 +618,7 @@ async function change(path, body, node) {
     const answer = await api(path, body);
     const keep = answer.state.policy.n_nodes === S.policy.n_nodes;
     setState(answer.state, { keepSelection: keep });
-    if (keep && node !== undefined && node !== null) select(node);
+    if (keep && node !== undefined && node !== null && index.has(node)) select(node);
     if (answer.warning) notice(`${answer.message}. ${answer.warning}`, "warning");
     else notice(answer.message + (keep ? "" : " (node ids renumbered)"), "info");
     await reexplain();
@@ -568,7 +643,7 @@ function renderHistory() {
 // -- explaining -----------------------------------------------------------------------------
 function initForms() {
   const names = S.policy.feature_names;
-  const root = S.policy.nodes[0].box;
+  const root = S.policy.space;
   $("obs-fields").replaceChildren(...names.map((name, f) => {
     const [lo, hi] = root[f];
     const range = lo === null && hi === null ? "any number" : `${bound(lo, true)} \u2026 ${bound(hi, false)}`;
@@ -779,6 +854,9 @@ function renderPictures() {
     parts.push(el("div", { class: "pair" },
       el("figure", { class: "map" }, el("img", { src: m.original, alt: "action map of the original policy" })),
       el("figure", { class: "map" }, el("img", { src: m.edited, alt: "action map of the edited policy" }))));
+    parts.push(el("p", { id: "map-legend", class: "muted small" },
+      "Each cell: the action the tree takes with the robot there. The dashed square is where episodes start "
+      + "(the robot is placed uniformly in it); the discs are the goal and the hole."));
   } else if (S.env.available && S.env.action_map !== null && pictures.episodes) {
     parts.push(el("p", { class: "muted" }, `No action map: ${S.env.action_map}.`));
   }
@@ -792,8 +870,8 @@ function renderPictures() {
 // -- wiring ---------------------------------------------------------------------------------
 function setUp() {
   setUpPanZoom();
-  $("undo").addEventListener("click", () => change("/api/undo", { revision: S.revision }));
-  $("redo").addEventListener("click", () => change("/api/redo", { revision: S.revision }));
+  $("undo").addEventListener("click", () => change("/api/undo", { revision: S.revision, view: viewRoot }));
+  $("redo").addEventListener("click", () => change("/api/redo", { revision: S.revision, view: viewRoot }));
   $("simplify").addEventListener("click", () => edit({ edit: "simplify" }));
   $("explain-form").addEventListener("submit", (event) => {
     event.preventDefault();
