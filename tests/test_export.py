@@ -378,3 +378,17 @@ def test_each_command_parses_its_own_flags_when_only_its_module_is_loaded(tmp_pa
     code = "import cqi.policy, sys; from cqi.learners.base import learner_classes; print(sorted(learner_classes()))"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.stdout.strip() == "['cqi', 'pyeatt']", done.stderr
+
+
+def test_the_modules_the_readme_names_are_reached_from_cqi():
+    """``import cqi`` imports its parts on first use, and what the README points to still works."""
+    code = (
+        "import cqi; print(cqi.core.seeding.__name__, cqi.learners.presets.__name__, cqi.envs.compiled.__name__, "
+        "cqi.envs.RobotNavEnv.__name__, cqi.CQI.__name__, cqi.train.__name__, 'TreePolicy' in dir(cqi))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.stdout.split() == [
+        "cqi.core.seeding", "cqi.learners.presets", "cqi.envs.compiled", "RobotNavEnv", "CQI", "train", "True"
+    ], done.stderr  # fmt: skip
+    with pytest.raises(AttributeError, match="module 'cqi' has no attribute 'nothing'"):
+        cqi.nothing  # noqa: B018

@@ -7,6 +7,7 @@ is a binary decision tree that grows only when a split would improve the policy.
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from cqi.core.lazy import submodules
 from cqi.core.numba_cache import drop_stale_cache
 
 drop_stale_cache()  # before any kernel module is imported
@@ -58,10 +59,13 @@ if TYPE_CHECKING:
     from cqi.training.schedules import ConstantSchedule, LinearSchedule, Schedule
 
 
+_submodule = submodules("cqi")
+
+
 def __getattr__(name: str) -> Any:
     module = _LAZY.get(name)
     if module is None:
-        raise AttributeError(f"module 'cqi' has no attribute {name!r}")
+        return _submodule(name)  # (cqi.learners, cqi.plots, ...: imported on first use too)
     value = getattr(importlib.import_module(module), name)
     globals()[name] = value  # (found directly from now on)
     return value

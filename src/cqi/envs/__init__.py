@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
+from cqi.core.lazy import submodules
+
 if TYPE_CHECKING:
     from cqi.envs.robotnav import RobotNavEnv
 
@@ -40,12 +42,15 @@ def register_envs() -> None:
 register_envs()
 
 
+_submodule = submodules("cqi.envs")
+
+
 def __getattr__(name: str) -> Any:
     if name == "RobotNavEnv":  # imported when first used: its compiled dynamics load numba
         from cqi.envs.robotnav import RobotNavEnv
 
         return RobotNavEnv
-    raise AttributeError(f"module 'cqi.envs' has no attribute {name!r}")
+    return _submodule(name)  # (cqi.envs.compiled, ...)
 
 
 __all__ = ["PRESETS", "RobotNavEnv", "register_envs"]
