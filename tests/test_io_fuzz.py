@@ -304,6 +304,42 @@ def test_the_whole_array_tree_check_agrees_with_the_node_by_node_one(arrays):
         pytest.fail("check_node_by_node returns only by raising")  # (it is called only when unsound)
 
 
+@FUZZ
+@given(valid_policies(), valid_policies())
+def test_equality_and_digest_are_those_of_the_files(a, b):
+    """``==`` and ``digest()`` compare arrays; they must agree with comparing what ``to_dict``
+    writes (the file, metadata aside), on random trees and on one changed in one place."""
+
+    def written(p):
+        return {k: v for k, v in p.to_dict().items() if k != "metadata"}
+
+    assert (a == b) == (written(a) == written(b))
+    assert a == TreePolicy.from_dict(a.to_dict()) and a.digest() == TreePolicy.from_dict(a.to_dict()).digest()
+    if a.n_nodes > 1:
+        leaf = int(np.flatnonzero(a.feature < 0)[0])
+        other = a.with_action(leaf, (int(a.action[leaf]) + 1) % a.n_actions)
+        assert (a == other) == (written(a) == written(other)) == (a.n_actions == 1)
+        assert (a.digest() == other.digest()) == (a.n_actions == 1)
+
+
+@FUZZ
+@given(valid_policies())
+def test_the_compiled_walk_is_the_reading_order_with_depths_parents_and_sizes(policy):
+    from cqi.core.walks import walk
+    from cqi.policy.export import preorder
+
+    w = walk(policy.feature, policy.children_left, policy.children_right)
+    assert w.order.tolist() == preorder(policy)
+    for node in range(policy.n_nodes):
+        children = [
+            int(c) for c in (policy.children_left[node], policy.children_right[node]) if policy.feature[node] >= 0
+        ]
+        for child in children:
+            assert w.parent[child] == node and w.depth[child] == w.depth[node] + 1
+        assert w.sizes[node] == 1 + sum(int(w.sizes[c]) for c in children)
+    assert w.parent[0] == -1 and w.depth[0] == 0 and w.sizes[0] == policy.n_nodes and w.depth.max() == policy.depth
+
+
 def test_loading_a_100000_deep_chain_is_close_to_parsing_its_json(tmp_path):
     """The loader's checks once took four to five times as long as parsing the JSON itself
     (2.5 s of 10.5 for ``cqi show`` on this chain); now about as long again as the parse."""
