@@ -18,6 +18,7 @@ from hypothesis import strategies as st
 
 from cqi import PolicyFormatError, TreePolicy, load_policy, save_policy
 from cqi.policy.format import node_by_node_arrays, well_formed_arrays
+from cqi.policy.io import parse_json
 from cqi.policy.tree_policy import check_node_by_node, tree_is_sound
 
 policy_from_dict = TreePolicy.from_dict
@@ -340,9 +341,10 @@ def test_the_compiled_walk_is_the_reading_order_with_depths_parents_and_sizes(po
     assert w.parent[0] == -1 and w.depth[0] == 0 and w.sizes[0] == policy.n_nodes and w.depth.max() == policy.depth
 
 
-def test_loading_a_100000_deep_chain_is_close_to_parsing_its_json(tmp_path):
-    """The loader's checks once took four to five times as long as parsing the JSON itself
-    (2.5 s of 10.5 for ``cqi show`` on this chain); now about as long again as the parse."""
+def test_checking_a_100000_deep_chain_costs_less_than_parsing_it(tmp_path):
+    """The loader's checks (node by node, then a Python walk of the tree) once took about 2.4
+    times as long as parsing the JSON (2.2 s of the 10.5 s ``cqi show`` took on this chain); now
+    well-formed nodes are checked list by list and the tree as whole arrays: less than the parse."""
     n = 100_000
     feature = np.r_[np.zeros(n, dtype=np.int64), -np.ones(n + 1, dtype=np.int64)]
     left = np.r_[n + np.arange(n), -np.ones(n + 1, dtype=np.int64)]
@@ -350,7 +352,8 @@ def test_loading_a_100000_deep_chain_is_close_to_parsing_its_json(tmp_path):
     chain = TreePolicy(feature, np.arange(2 * n + 1, dtype=float), left, right, np.zeros((2 * n + 1, 3)))
     path = tmp_path / "chain.json"
     save_policy(chain, path)
-    text = path.read_text()
+    raw = path.read_bytes()
+    data = parse_json(raw, "chain.json")
 
     def best(work) -> float:
         times = []
@@ -360,10 +363,10 @@ def test_loading_a_100000_deep_chain_is_close_to_parsing_its_json(tmp_path):
             times.append(time.perf_counter() - start)
         return min(times)
 
-    parse = best(lambda: json.loads(text))
-    load = best(lambda: load_policy(path))
-    assert load_policy(path) == chain
-    assert load < 3.0 * parse, (load, parse)
+    parse = best(lambda: parse_json(raw, "chain.json"))
+    checks = best(lambda: TreePolicy.from_dict(data))
+    assert TreePolicy.from_dict(data) == chain == load_policy(path)
+    assert checks < 1.25 * parse, (checks, parse)
 
 
 @pytest.mark.parametrize(
