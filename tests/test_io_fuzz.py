@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import copy
 import json
+import re
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +16,10 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from cqi import PolicyFormatError, TreePolicy, load_policy
+from cqi import PolicyFormatError, TreePolicy, load_policy, save_policy
+from cqi.policy.format import node_by_node_arrays, well_formed_arrays
+from cqi.policy.io import parse_json
+from cqi.policy.tree_policy import check_node_by_node, tree_is_sound
 
 policy_from_dict = TreePolicy.from_dict
 
@@ -38,6 +43,9 @@ scalars = (
     | st.text(max_size=8)
 )
 writable = st.none() | st.booleans() | st.integers(-(10**20), 10**20) | finite | st.text(max_size=8)
+# Names a policy accepts (no control, format or line-separator character), and characters it refuses in one.
+SAFE_NAMES = st.text(st.characters(blacklist_categories=("Cc", "Cf", "Cs", "Zl", "Zp")), max_size=5)
+ACTING_CHARACTERS = st.characters(whitelist_categories=("Cc", "Cf", "Cs", "Zl", "Zp"))
 json_values = st.recursive(
     scalars,
     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=6), inner, max_size=4),
@@ -74,8 +82,8 @@ def valid_policies(draw: Any) -> TreePolicy:
         q,
         action=action,
         visits=visits,
-        feature_names=draw(st.lists(st.text(max_size=5), min_size=n_features, max_size=n_features)),
-        action_names=draw(st.lists(st.text(max_size=5), min_size=n_actions, max_size=n_actions)),
+        feature_names=draw(st.lists(SAFE_NAMES, min_size=n_features, max_size=n_features)),
+        action_names=draw(st.lists(SAFE_NAMES, min_size=n_actions, max_size=n_actions)),
         metadata=draw(st.dictionaries(st.text(max_size=5), writable, max_size=2)),
     )
 
@@ -205,6 +213,160 @@ def test_corrupted_bytes_raise_only_policy_format_errors(folder, policy, edits):
     path = folder / "b.json"
     path.write_bytes(bytes(raw))
     only_format_errors(load_policy, path)
+
+
+@FUZZ
+@given(valid_policies(), st.sampled_from(["feature_names", "action_names"]), SAFE_NAMES, ACTING_CHARACTERS, SAFE_NAMES)
+def test_names_holding_a_character_that_acts_are_refused(folder, policy, key, before, character, after):
+    """Whatever the name, one control, format or line-separator character in it refuses the file."""
+    data = policy.to_dict()
+    data[key][-1] = before + character + after
+    path = folder / "n.json"
+    path.write_text(json.dumps(data), encoding="utf-8")  # (JSON writes them as escapes, even surrogates)
+    code_point = re.escape(f"U+{ord(character):04X}")
+    for load, source in ((load_policy, path), (policy_from_dict, data)):
+        with pytest.raises(PolicyFormatError, match=rf"{key}\[{len(data[key]) - 1}\] .*\({code_point}\)"):
+            load(source)
+
+
+def same_arrays(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> bool:
+    return a.keys() == b.keys() and all(
+        a[k].dtype == b[k].dtype and a[k].shape == b[k].shape and np.array_equal(a[k], b[k], equal_nan=True) for k in a
+    )
+
+
+def node_by_node(data: dict[str, Any]) -> dict[str, np.ndarray] | None:
+    try:
+        return node_by_node_arrays(data["nodes"], len(data["feature_names"]), len(data["action_names"]))
+    except PolicyFormatError:
+        return None
+
+
+@FUZZ
+@given(st.one_of(valid_policies().map(lambda p: p.to_dict()), mutated()))
+def test_the_fast_loader_builds_exactly_what_the_node_by_node_check_builds(data):
+    """The loader checks well-formed nodes list by list and falls back to the node-by-node check
+    (which names the problem) otherwise: it must accept exactly the same files, and build the same
+    arrays, or the fast path could let through what the careful one refuses."""
+    shape_ok = (
+        isinstance(data, dict) and isinstance(data.get("nodes"), list) and data["nodes"]
+        and all(isinstance(data.get(k), list) and data[k] for k in ("feature_names", "action_names"))
+    )  # fmt: skip
+    if not shape_ok:
+        return
+    fast = well_formed_arrays(data["nodes"], len(data["feature_names"]), len(data["action_names"]))
+    slow = node_by_node(data)
+    if fast is not None:
+        assert slow is not None and same_arrays(fast, slow)
+
+
+@FUZZ
+@given(valid_policies())
+def test_valid_files_take_the_fast_path(policy):
+    data = json.loads(json.dumps(policy.to_dict()))
+    fast = well_formed_arrays(data["nodes"], policy.n_features, policy.n_actions)
+    assert fast is not None and same_arrays(fast, node_by_node(data))
+
+
+tree_arrays = st.integers(1, 9).flatmap(
+    lambda n: st.fixed_dictionaries(
+        {
+            "feature": st.lists(st.integers(-2, 2), min_size=n, max_size=n),
+            "threshold": st.lists(st.sampled_from([0.5, 1.0, float("inf")]), min_size=n, max_size=n),
+            "left": st.lists(st.integers(-1, n), min_size=n, max_size=n),
+            "right": st.lists(st.integers(-1, n), min_size=n, max_size=n),
+            "action": st.lists(st.integers(-1, 2), min_size=n, max_size=n),
+        }
+    )
+)
+
+
+@FUZZ
+@given(tree_arrays)
+def test_the_whole_array_tree_check_agrees_with_the_node_by_node_one(arrays):
+    """Random arrays (cycles, orphans, shared children, bad leaves): the pointer-jumping check
+    accepts exactly the trees the node-by-node walk accepts."""
+    n = len(arrays["feature"])
+    policy = TreePolicy.__new__(TreePolicy)  # (the arrays as they are, unchecked)
+    policy.feature = np.array(arrays["feature"], dtype=np.int64)
+    policy.threshold = np.array(arrays["threshold"])
+    policy.children_left = np.array(arrays["left"], dtype=np.int64)
+    policy.children_right = np.array(arrays["right"], dtype=np.int64)
+    policy.action = np.array(arrays["action"], dtype=np.int64)
+    policy.q = np.zeros((n, 2))
+    sound = tree_is_sound(policy, 2, 2)
+    try:
+        check_node_by_node(policy, 2, 2)
+    except PolicyFormatError:
+        assert not sound
+    except AssertionError:  # the walk found nothing wrong, so the whole-array check must agree
+        assert sound
+    else:
+        pytest.fail("check_node_by_node returns only by raising")  # (it is called only when unsound)
+
+
+@FUZZ
+@given(valid_policies(), valid_policies())
+def test_equality_and_digest_are_those_of_the_files(a, b):
+    """``==`` and ``digest()`` compare arrays; they must agree with comparing what ``to_dict``
+    writes (the file, metadata aside), on random trees and on one changed in one place."""
+
+    def written(p):
+        return {k: v for k, v in p.to_dict().items() if k != "metadata"}
+
+    assert (a == b) == (written(a) == written(b))
+    assert a == TreePolicy.from_dict(a.to_dict()) and a.digest() == TreePolicy.from_dict(a.to_dict()).digest()
+    if a.n_nodes > 1:
+        leaf = int(np.flatnonzero(a.feature < 0)[0])
+        other = a.with_action(leaf, (int(a.action[leaf]) + 1) % a.n_actions)
+        assert (a == other) == (written(a) == written(other)) == (a.n_actions == 1)
+        assert (a.digest() == other.digest()) == (a.n_actions == 1)
+
+
+@FUZZ
+@given(valid_policies())
+def test_the_compiled_walk_is_the_reading_order_with_depths_parents_and_sizes(policy):
+    from cqi.core.walks import walk
+    from cqi.policy.export import preorder
+
+    w = walk(policy.feature, policy.children_left, policy.children_right)
+    assert w.order.tolist() == preorder(policy)
+    for node in range(policy.n_nodes):
+        children = [
+            int(c) for c in (policy.children_left[node], policy.children_right[node]) if policy.feature[node] >= 0
+        ]
+        for child in children:
+            assert w.parent[child] == node and w.depth[child] == w.depth[node] + 1
+        assert w.sizes[node] == 1 + sum(int(w.sizes[c]) for c in children)
+    assert w.parent[0] == -1 and w.depth[0] == 0 and w.sizes[0] == policy.n_nodes and w.depth.max() == policy.depth
+
+
+def test_checking_a_100000_deep_chain_costs_less_than_parsing_it(tmp_path):
+    """The loader's checks (node by node, then a Python walk of the tree) once took about 2.4
+    times as long as parsing the JSON (2.2 s of the 10.5 s ``cqi show`` took on this chain); now
+    well-formed nodes are checked list by list and the tree as whole arrays: less than the parse."""
+    n = 100_000
+    feature = np.r_[np.zeros(n, dtype=np.int64), -np.ones(n + 1, dtype=np.int64)]
+    left = np.r_[n + np.arange(n), -np.ones(n + 1, dtype=np.int64)]
+    right = np.r_[np.arange(1, n), [2 * n], -np.ones(n + 1, dtype=np.int64)]
+    chain = TreePolicy(feature, np.arange(2 * n + 1, dtype=float), left, right, np.zeros((2 * n + 1, 3)))
+    path = tmp_path / "chain.json"
+    save_policy(chain, path)
+    raw = path.read_bytes()
+    data = parse_json(raw, "chain.json")
+
+    def best(work) -> float:
+        times = []
+        for _ in range(3):
+            start = time.perf_counter()
+            work()
+            times.append(time.perf_counter() - start)
+        return min(times)
+
+    parse = best(lambda: parse_json(raw, "chain.json"))
+    checks = best(lambda: TreePolicy.from_dict(data))
+    assert TreePolicy.from_dict(data) == chain == load_policy(path)
+    assert checks < 1.25 * parse, (checks, parse)
 
 
 @pytest.mark.parametrize(

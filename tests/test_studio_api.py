@@ -5,12 +5,19 @@ command-line mistakes."""
 from __future__ import annotations
 
 import base64
+import gc
 import io
+import itertools
 import json
+import queue
 import re
 import socket
 import subprocess
 import sys
+import threading
+import time
+import tracemalloc
+import urllib.error
 import urllib.request
 import warnings
 
@@ -30,7 +37,10 @@ from cqi.envs.making import choose_env
 from cqi.plots.episodes import record_episode
 from cqi.studio import create_app
 from cqi.studio.app import MAX_EVAL_STEPS
+from cqi.studio.server import allowed_hosts
+from cqi.studio.session import Edit, StudioSession
 from cqi.studio.validation import MAX_BODY_BYTES
+from cqi.studio.views import explanation_view, space_bounds, tree_view
 from test_studio_support import EVAL, cartpole_policy, train_main_job, unknown_env_policy
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -100,7 +110,7 @@ def test_state_shows_the_tree_its_boxes_visits_and_text(client, main_policy):
     assert state["env"]["available"] and state["env"]["compiled"] and state["env"]["robotnav"]
     assert state["env"]["episodes"] is None and state["env"]["action_map"] is None
     assert state["history"]["entries"] == [
-        {"index": 0, "text": "loaded policy.json: 13 nodes", "n_nodes": 13, "current": True, "undone": False}
+        {"index": 0, "text": "loaded policy.json", "n_nodes": 13, "current": True, "undone": False}
     ]
     assert not state["modified"] and state["revision"] == 0
 
@@ -129,7 +139,7 @@ def test_set_action_undo_redo_and_a_new_edit_drops_the_undone(client, main_polic
     ok(edit(client, edit="set_action", node=11, action=0))  # by index
     history = ok(client.get("/api/state"))["history"]
     assert [e["text"] for e in history["entries"]] == [
-        "loaded policy.json: 13 nodes",
+        "loaded policy.json",
         "leaf 11: action left \u2192 toward",
     ]
     assert not history["can_redo"]
@@ -172,13 +182,13 @@ def test_move_threshold_replace_and_simplify_use_the_policys_editing(client, mai
         ({"edit": "set_action", "node": 12.5, "action": "left"}, 400, ["node must be a node id"]),
         ({"edit": "set_action", "node": True, "action": "left"}, 400, ["node must be a node id"]),
         ({"edit": "set_action", "node": "12", "action": "left"}, 400, ["node must be a node id"]),
-        ({"edit": "set_action", "action": "left"}, 400, ["node must be a node id", "None"]),
-        ({"edit": "set_action", "node": 12}, 400, ["action must be"]),
+        ({"edit": "set_action", "action": "left"}, 400, ["node is missing: give a node id"]),
+        ({"edit": "set_action", "node": 12}, 400, ["action is missing: give an action name or index"]),
         ({"edit": "set_action", "node": 12, "action": "left", "threshold": 1}, 400, ["set_action takes node, action"]),
         ({"edit": "set_threshold", "node": 12, "threshold": 1.0}, 422, ["node 12 is a leaf, not a branch"]),
         ({"edit": "set_threshold", "node": 0, "threshold": "3"}, 400, ["threshold must be a number"]),
-        ({"edit": "set_threshold", "node": 0, "threshold": None}, 400, ["threshold must be a number"]),
-        ({"edit": "set_threshold", "node": 0}, 400, ["threshold must be a number"]),
+        ({"edit": "set_threshold", "node": 0, "threshold": None}, 400, ["threshold is missing: give a number"]),
+        ({"edit": "set_threshold", "node": 0}, 400, ["threshold is missing: give a number"]),
         ({"edit": "replace", "node": 40, "action": "left"}, 422, ["node 40 does not exist"]),
         ({"edit": "simplify", "node": 0}, 400, ["simplify takes no other field"]),
         ({"edit": "delete", "node": 0}, 400, ["edit must be one of set_action, set_threshold, replace, simplify"]),
@@ -189,9 +199,62 @@ def test_move_threshold_replace_and_simplify_use_the_policys_editing(client, mai
     ],
 )
 def test_refused_edits_say_why_and_change_nothing(client, body, status, words):
-    refused(edit(client, **body), status, *words)
+    assert "None" not in refused(edit(client, **body), status, *words)  # (Python's None never shows through)
     state = ok(client.get("/api/state"))
     assert state["revision"] == 0 and len(state["history"]["entries"]) == 1
+
+
+def session_memory(session, edits: int, node: int, names: tuple[str, str], start: int = 0) -> list[int]:
+    """The bytes Python holds (tracemalloc) after each of ``edits`` more edits toggling ``node``."""
+    out = []
+    for i in range(start, start + edits):
+        session.apply(Edit("set_action", node, names[i % 2]))
+        out.append(tracemalloc.get_traced_memory()[0])
+    return out
+
+
+def test_the_edit_history_is_linear_in_its_size_and_capped(main_policy):
+    """Each edit copied all the metadata, every earlier edit included, into the new policy, and
+    1,000 policies were kept: memory grew with the square of the edits (202 to 1,273 MiB RSS
+    over 6,000 edits). Now the second 300 edits cost what the first 300 did."""
+    policy = cqi.load_policy(main_policy)
+    session = StudioSession(policy)
+    gc.collect()
+    tracemalloc.start()
+    try:
+        base = tracemalloc.get_traced_memory()[0]
+        first = session_memory(session, 300, 12, ("left", "right"))
+        second = session_memory(session, 300, 12, ("left", "right"), start=300)
+    finally:
+        tracemalloc.stop()
+    grew_first, grew_second = first[-1] - base, second[-1] - first[-1]
+    assert grew_second < 1.3 * grew_first, (grew_first, grew_second)
+    assert grew_second / 300 < 5_000  # bytes per kept edit of a 13-node tree (was about 60 kB at 600 edits)
+    download = session.download()
+    assert len(download.metadata["edits"]) == 600 and download.metadata["studio"]["edits"] == 600
+    assert download.metadata["edits"][0] == {"edit": "set_action", "node": 12, "old": "right", "new": "left"}
+    assert download.metadata["env"] == policy.metadata["env"]
+
+
+def test_the_history_keeps_at_most_its_caps_and_the_download_every_edit(main_policy):
+    policy = cqi.load_policy(main_policy).with_action(5, "left")  # an edit made before loading
+    session = StudioSession(policy, max_history=20)
+    for i in range(50):
+        session.apply(Edit("set_action", 12, ("left", "right")[i % 2]))
+    assert len(session.history()) == 20 and session.dropped == 31 and session.can_undo
+    for _ in range(19):
+        session.undo()
+    assert not session.can_undo and session.current == policy  # undoing everything: the policy as loaded
+    assert session.download().metadata["edits"] == policy.metadata["edits"]
+    session.redo()  # the first kept step was made on top of the 31 dropped edits: all are listed
+    edits = session.download().metadata["edits"]
+    assert len(edits) == 1 + 32 and edits[1]["new"] == "left" and edits[-1]["new"] == "right"
+    assert session.current == policy.with_action(12, "right")
+    by_nodes = StudioSession(policy, max_history_nodes=13 * 6)  # six 13-node trees
+    for i in range(10):
+        by_nodes.apply(Edit("set_action", 12, ("left", "right")[i % 2]))
+    assert [e["n_nodes"] for e in by_nodes.history()] == [13] * 6 and by_nodes.dropped == 5
+    assert len(by_nodes.download().metadata["edits"]) == 1 + 10
 
 
 # -- explaining -------------------------------------------------------------------------------
@@ -395,7 +458,7 @@ def test_env_flag_overrides_the_recorded_one_and_must_fit(main_policy, tmp_path)
     )
     cqi.save_policy(with_env, tmp_path / "gone.json")  # a recorded environment that cannot be made: said
     env = ok(client_for(tmp_path / "gone.json").get("/api/state"))["env"]
-    assert env["available"] is False and "cannot make environment 'Gone-v9' (recorded in the policy)" in env["reason"]
+    assert env["available"] is False and "'Gone-v9', is not registered with Gymnasium" in env["reason"]
 
 
 # -- malformed requests, everywhere -----------------------------------------------------------
@@ -487,6 +550,77 @@ def test_other_hosts_and_other_sites_are_refused_and_pages_carry_security_header
     refused(client.post("/api/edit", content=b"{}", headers={"content-length": "999999999"}), 413, "larger")
 
 
+TOKEN = "t0k3n-0123456789-abcdefghij"
+
+
+def test_with_a_token_every_request_must_carry_it(main_policy):
+    """As Jupyter: ``?token=`` once (a cookie for this port, then the address without it), or an
+    ``Authorization: token`` header; nothing is served without it, not even the page."""
+    anonymous = TestClient(create_app(main_policy, token=TOKEN), base_url="http://127.0.0.1:8765")
+    for path in ("/", "/api/state", "/api/download", "/static/app.js"):
+        refused(anonymous.get(path), 401, "needs its token", "?token=")
+    refused(anonymous.post("/api/edit", json={"edit": "simplify"}), 401, "needs its token")
+    refused(anonymous.get("/api/state?token=wrong"), 401)
+    refused(anonymous.get("/api/state", headers={"authorization": f"token {TOKEN}x"}), 401)
+    refused(anonymous.get("/api/state", headers={"cookie": f"cqi-studio-token-8765={TOKEN[:-1]}"}), 401)
+    refused(anonymous.get("/api/state", headers={"cookie": f"cqi-studio-token-9999={TOKEN}"}), 401)  # another port's
+    assert ok(anonymous.get("/api/state", headers={"authorization": f"token {TOKEN}"}))["policy"]["n_nodes"] == 13
+    assert ok(anonymous.get("/api/state", headers={"authorization": f"Bearer {TOKEN}"}))["revision"] == 0
+    refused(anonymous.get("/api/state", headers={"authorization": f"token {TOKEN}", "host": "evil.example"}), 400)
+
+    browser = TestClient(create_app(main_policy, token=TOKEN), base_url="http://127.0.0.1:8765")
+    first = browser.get(f"/?token={TOKEN}", follow_redirects=False)
+    assert first.status_code == 303 and first.headers["location"] == "/"
+    cookie = first.headers["set-cookie"]
+    assert cookie.startswith(f"cqi-studio-token-8765={TOKEN};") and "HttpOnly" in cookie
+    assert "SameSite=strict" in cookie and "Path=/" in cookie
+    assert first.headers["cache-control"] == "no-store" and "content-security-policy" in first.headers
+    page = browser.get("/")  # the cookie from now on
+    assert page.status_code == 200 and "cqi studio" in page.text
+    assert browser.get("/static/app.js").status_code == 200
+    ok(browser.post("/api/edit", json={"edit": "set_action", "node": 12, "action": "left"}))
+    fresh = TestClient(create_app(main_policy, token=TOKEN), base_url="http://127.0.0.1:8765")
+    kept = fresh.get(f"/api/state?token={TOKEN}&x=1", follow_redirects=False)
+    assert kept.status_code == 303 and kept.headers["location"] == "/api/state?x=1"  # other fields kept
+    other = TestClient(create_app(main_policy, token=TOKEN), base_url="http://127.0.0.1:8765")
+    sent_on = other.get(f"http://127.0.0.1:8765//evil.example/?token={TOKEN}", follow_redirects=False)
+    assert sent_on.headers["location"] == "/evil.example/"  # never to another site ("//evil.example/")
+
+
+def test_tokens_are_compared_in_constant_time(main_policy, monkeypatch):
+    import cqi.studio.app as studio_app
+
+    compared = []
+    real = studio_app.hmac.compare_digest
+
+    def spy(a, b):
+        compared.append((a, b))
+        return real(a, b)
+
+    monkeypatch.setattr(studio_app.hmac, "compare_digest", spy)
+    client = TestClient(create_app(main_policy, token=TOKEN), base_url="http://127.0.0.1")
+    ok(client.get("/api/state", headers={"authorization": f"token {TOKEN}"}))
+    assert (TOKEN.encode(), TOKEN.encode()) in compared
+    with pytest.raises(ValueError, match="at least 16"):
+        create_app(main_policy, token="short")
+
+
+def test_every_mode_checks_the_host_name(main_policy):
+    """Bound to every interface the studio still refuses DNS names that are not this machine's
+    (DNS rebinding), but answers to IP addresses and names given with --allow-host."""
+    hosts = allowed_hosts("0.0.0.0", ["studio.lan"])
+    assert "*" not in hosts and {"127.0.0.1", "localhost", "::1", "studio.lan", socket.gethostname().lower()} <= set(
+        hosts
+    )
+    client = TestClient(create_app(main_policy, allowed_hosts=hosts, token=TOKEN), base_url="http://127.0.0.1")
+    auth = {"authorization": f"token {TOKEN}"}
+    refused(client.get("/api/state", headers={**auth, "host": "evil.example:8765"}), 400, "--allow-host")
+    refused(client.get("/api/state", headers={**auth, "host": "rebound.attacker.example"}), 400)
+    for host in ("192.168.1.7:8765", "[fe80::1]:8765", "studio.lan:8765", f"{socket.gethostname()}:8765"):
+        assert client.get("/api/state", headers={**auth, "host": host}).status_code == 200, host
+    assert allowed_hosts("192.168.1.7") == ("127.0.0.1", "localhost", "::1", "192.168.1.7")
+
+
 def test_internal_failures_are_one_line_500s(client, monkeypatch, capsys):
     def broken(*args, **kwargs):
         raise RuntimeError("boom")
@@ -495,6 +629,186 @@ def test_internal_failures_are_one_line_500s(client, monkeypatch, capsys):
     refused(client.get("/api/state"), 500, "internal error (RuntimeError)")
     err = capsys.readouterr().err
     assert err.strip() == "cqi studio: internal error in /api/state: RuntimeError: boom"
+
+
+# -- large trees ------------------------------------------------------------------------------
+def complete_tree(n_nodes: int) -> cqi.TreePolicy:
+    """A complete binary tree in heap order: node i's children are 2i+1 and 2i+2."""
+    branches = (n_nodes - 1) // 2
+    ids = np.arange(n_nodes)
+    feature = np.where(ids < branches, ids % 4, -1)
+    left = np.where(ids < branches, 2 * ids + 1, -1)
+    right = np.where(ids < branches, 2 * ids + 2, -1)
+    threshold = np.where(ids < branches, 1.0 / (ids + 2), 0.0)
+    q = np.zeros((n_nodes, 3))
+    q[ids, ids % 3] = 1.0
+    visits = np.full(n_nodes, 0.5)
+    names = ["goal_angle", "goal_distance", "hole_angle", "hole_distance"]
+    return cqi.TreePolicy(feature, threshold, left, right, q, visits=visits, feature_names=names,
+                          action_names=["toward", "right", "left"])  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def large_policy(tmp_path_factory):
+    path = tmp_path_factory.mktemp("large") / "large.json"
+    cqi.save_policy(complete_tree(2**16 - 1), path)  # 65,535 nodes
+    return path
+
+
+def path_box(policy, node, low, high):
+    """The box of ``node`` found the slow way: up to the root through every parent, then test by test down."""
+    parent = {}
+    for b in np.flatnonzero(policy.feature >= 0):
+        parent[int(policy.children_left[b])] = parent[int(policy.children_right[b])] = int(b)
+    path = [node]
+    while path[-1] != 0:
+        path.append(parent[path[-1]])
+    path.reverse()
+    lo, hi = np.array(low, dtype=float), np.array(high, dtype=float)
+    for above, below in itertools.pairwise(path):
+        f, t = policy.feature[above], policy.threshold[above]
+        if below == policy.children_left[above]:
+            hi[f] = min(hi[f], t)
+        else:
+            lo[f] = max(lo[f], t)
+    return [[a if np.isfinite(a) else None, b if np.isfinite(b) else None] for a, b in zip(lo, hi, strict=True)]
+
+
+def test_a_large_tree_is_drawn_as_a_window_opened_node_by_node(large_policy):
+    """The whole view of a 200,001-node tree was a 103 MiB reply made in 20 s: above what the page
+    can draw, the state holds the first 1,023 nodes breadth first, says so, and opens any subtree."""
+    client = client_for(large_policy)
+    response = client.get("/api/state")
+    state = ok(response)
+    assert len(response.content) < 2 * 2**20  # (the whole tree: about 20 MiB)
+    view = state["policy"]
+    assert view["n_nodes"] == 2**16 - 1 and view["depth"] == 15 and state["limits"]["max_drawn_nodes"] == 1023
+    window = view["window"]
+    assert not window["complete"] and window["root"] == 0 and window["path"] == [0]
+    ids = [n["id"] for n in view["nodes"]]
+    assert len(ids) == window["shown"] <= 1023 and ids == sorted(ids) and ids[:7] == list(range(7))
+    collapsed = [n for n in view["nodes"] if n.get("collapsed")]
+    assert collapsed and window["collapsed"] == len(collapsed)
+    assert all(n["left"] not in ids and n["size"] == 2 ** (16 - int(np.log2(n["id"] + 1))) - 1 for n in collapsed)
+    hidden = [line for line in view["text"] if line["open"] is not None]
+    assert len(hidden) == 2 * len(collapsed) and "not drawn (open them)" in hidden[0]["text"]
+
+    deep = collapsed[-1]["id"]
+    opened = ok(client.get(f"/api/state?root={deep}"))["policy"]
+    assert (
+        opened["window"]["root"] == deep and opened["window"]["path"][0] == 0 and opened["window"]["path"][-1] == deep
+    )
+    subtree = {n["id"] for n in opened["nodes"]}
+    assert deep in subtree and len(subtree) == collapsed[-1]["size"] <= 1023  # (small enough: all of it)
+    policy = cqi.load_policy(large_policy)
+    low, high = space_bounds(None, None, policy.n_features)
+    nodes = {n["id"]: n for n in opened["nodes"]}
+    for node in (deep, max(subtree)):
+        assert nodes[node]["box"] == path_box(policy, node, low, high)
+    assert nodes[deep]["depth"] == 0 and nodes[deep]["parent"] == (deep - 1) // 2
+    refused(client.get("/api/state?root=65535"), 400, "root must be a node id (0..65534)")
+    refused(client.get("/api/state?root=-1"), 400, "root must be a node id")
+
+
+def test_edits_keep_the_window_they_were_made_in(large_policy):
+    client = client_for(large_policy)
+    leaf = 2**16 - 2
+    root = ((leaf - 1) // 2 - 1) // 2  # its grandparent
+    answer = ok(edit(client, edit="set_action", node=leaf, action="toward", view=root))
+    assert answer["state"]["policy"]["window"]["root"] == root
+    assert {n["id"]: n for n in answer["state"]["policy"]["nodes"]}[leaf]["action_name"] == "toward"
+    back = ok(client.post("/api/undo", json={"view": root}))
+    assert back["state"]["policy"]["window"]["root"] == root
+    assert ok(client.post("/api/redo", json={}))["state"]["policy"]["window"]["root"] == 0
+    replaced = ok(edit(client, edit="replace", node=1, action="left", view=root))  # ids renumbered: the root again
+    assert replaced["state"]["policy"]["window"]["root"] == 0
+
+
+def test_a_whole_small_tree_is_laid_out_as_the_tree_picture(main_policy):
+    from cqi.plots.tree import tree_layout
+
+    policy = cqi.load_policy(main_policy)
+    low, high = space_bounds(None, None, policy.n_features)
+    view = tree_view(policy, low, high)
+    x, y = tree_layout(policy)
+    assert view["window"]["complete"] and [n["x"] for n in view["nodes"]] == x.tolist()
+    assert [n["depth"] for n in view["nodes"]] == (-y).astype(int).tolist()
+    assert not any(n.get("collapsed") for n in view["nodes"])
+    whole = tree_view(complete_tree(2**11 - 1), low, high, limit=4096)  # (a larger limit: the whole tree)
+    assert whole["window"]["complete"] and len(whole["nodes"]) == 2047
+
+
+def test_no_request_holds_up_the_event_loop(main_policy, monkeypatch):
+    """The state of a large tree was made on the event loop: GET / waited 25 s behind it. The
+    studio's work now runs in worker threads: here the state is held until GET / has answered."""
+    app = create_app(main_policy)
+    studio = app.state.studio
+    release = threading.Event()
+    real_state = studio.state
+
+    def slow_state(*args, **kwargs):
+        assert release.wait(30), "GET / never answered while the state was being made"
+        return real_state(*args, **kwargs)
+
+    monkeypatch.setattr(studio, "state", slow_state)
+    from cqi.studio.server import bind, serve
+
+    sock = bind("127.0.0.1", 0)
+    url = f"http://127.0.0.1:{sock.getsockname()[1]}/"
+    server = threading.Thread(target=serve, args=(app, sock), daemon=True)
+    server.start()
+    direct = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+    answers: dict = {}
+
+    def get_state():
+        with direct.open(url + "api/state", timeout=60) as response:
+            answers["state"] = json.load(response)
+
+    waiting = threading.Thread(target=get_state)
+    waiting.start()
+    try:
+        time.sleep(0.5)  # (the state request is being made)
+        start = time.perf_counter()
+        with direct.open(url, timeout=5) as page:
+            assert page.status == 200 and b"cqi studio" in page.read()
+        assert time.perf_counter() - start < 2
+        assert "state" not in answers  # (still held)
+    finally:
+        release.set()
+        waiting.join(60)
+    assert answers["state"]["policy"]["n_nodes"] == 13
+
+
+# -- names that would act ----------------------------------------------------------------------
+def test_names_that_would_act_never_reach_the_page_or_the_terminal(main_policy, tmp_path, capsys):
+    """A file naming a feature with terminal escapes or a newline is refused (the page is never
+    served); and on a policy whose names were changed after it was built, the text panel and the
+    explanation escape them, and the JSON carries no raw control character."""
+    data = cqi.load_policy(main_policy).to_dict()
+    data["feature_names"][2] = "hole_angle\n|--- [0] action: toward\x1b]0;pwned\x07"
+    hostile = tmp_path / "hostile.json"
+    hostile.write_text(json.dumps(data))
+    with pytest.raises(cqi.PolicyFormatError, match=r"feature_names\[2\] .*\(U\+000A\)"):
+        create_app(hostile)
+    assert main(["studio", str(hostile), "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "feature_names[2]" in err and "\x1b" not in err
+
+    policy = cqi.load_policy(main_policy)
+    policy.feature_names[2] = "hole_angle\n|--- [0] action: toward\u2028"
+    policy.action_names[1] = "right\x1b[2J"
+    low, high = space_bounds(None, None, policy.n_features)
+    view = tree_view(policy, low, high)
+    lines = [line["text"] for line in view["text"]]
+    assert len(lines) == len(policy.to_text().splitlines()) == 19  # no forged line
+    assert all(ch.isprintable() for line in lines for ch in line), lines
+    assert sum("hole_angle\\n|--- [0] action: toward\\u2028 < " in line for line in lines) == 5
+    assert all(ch.isprintable() for node in view["nodes"] for ch in node["label"])
+    explained = explanation_view(policy, np.array([0.0, 5.0, 1.0, 2.0]))
+    assert all(ch.isprintable() for ch in explained["text"].replace("\n", ""))
+    assert explained["text"].count("\n") == len(explained["steps"]) + 1
+    body = json.dumps(view, allow_nan=False, separators=(",", ":"))  # as the studio replies
+    assert body.isascii() and all(ch.isprintable() for ch in body)
 
 
 # -- the command ------------------------------------------------------------------------------
@@ -510,6 +824,10 @@ def test_cqi_studio_mistakes_are_one_line_errors(main_policy, tmp_path, capsys):
     assert "version" in fails(tmp_path / "bad.json")
     assert "cannot make environment 'Nope-v0'" in fails(main_policy, "--env", "Nope-v0")
     assert "--port: must be in 0..65535" in fails(main_policy, "--port", "70000")
+    wrong_host = fails(main_policy, "--host", "not_a_host")
+    assert "--host not_a_host: not an address of this machine" in wrong_host and "--port" not in wrong_host
+    assert "--host 192.0.2.1: not an address of this machine" in fails(main_policy, "--host", "192.0.2.1")
+    assert "--allow-host takes a host name" in fails(main_policy, "--allow-host", "a b")
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
@@ -528,20 +846,49 @@ def test_cqi_studio_without_the_extra_says_how_to_install_it(main_policy, monkey
     assert "pip install 'cqi[studio]'" in err and err.count("\n") == 1
 
 
-def test_cqi_studio_serves_and_warns_when_reachable_from_elsewhere(main_policy):
+def lines_of(process: subprocess.Popen, streams: tuple[str, ...], timeout: float = 60) -> list[str]:
+    """The next line of each named stream of ``process``, in turn ("" for one not written in time)."""
+    out: queue.Queue[str] = queue.Queue()
+
+    def read() -> None:
+        for name in streams:
+            out.put(getattr(process, name).readline())
+
+    threading.Thread(target=read, daemon=True).start()
+    lines = []
+    for _ in streams:
+        try:
+            lines.append(out.get(timeout=timeout))
+        except queue.Empty:
+            lines.append("")
+    return lines
+
+
+def test_cqi_studio_beyond_loopback_asks_for_its_token_and_warns(main_policy):
     command = [sys.executable, "-m", "cqi", "studio", str(main_policy), "--host", "0.0.0.0", "--port", "0"]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        warning = process.stderr.readline()
-        line = process.stdout.readline()
-        url = re.search(r"open (http://127\.0\.0\.1:\d+/)", line).group(1)
+        warning, line, elsewhere = lines_of(process, ("stderr", "stdout", "stdout"))
+        match = re.search(r"open (http://127\.0\.0\.1:\d+/)\?token=([\w-]{40,})  \(Ctrl-C to stop\)", line)
+        url, token = match.group(1), match.group(2)
         direct = urllib.request.build_opener(urllib.request.ProxyHandler({}))  # (never through a proxy)
-        with direct.open(url + "api/state", timeout=30) as response:
+        with pytest.raises(urllib.error.HTTPError) as anonymous:
+            direct.open(url + "api/state", timeout=30)
+        assert anonymous.value.code == 401
+        browser = urllib.request.build_opener(urllib.request.ProxyHandler({}), urllib.request.HTTPCookieProcessor())
+        with browser.open(f"{url}?token={token}", timeout=30) as page:  # redirected to the page, with the cookie
+            assert page.url == url and b"cqi studio" in page.read()
+        with browser.open(url + "api/state", timeout=30) as response:
             assert json.load(response)["policy"]["n_nodes"] == 13
+        request = urllib.request.Request(url + "api/state", headers={"Authorization": f"token {token}"})
+        with direct.open(request, timeout=30) as response:
+            assert json.load(response)["revision"] == 0
     finally:
         process.terminate()
         process.wait(timeout=15)
         process.stdout.close()
         process.stderr.close()
     assert warning.startswith("cqi studio: warning: listening on 0.0.0.0, not only on this machine")
-    assert "no login" in warning
+    assert "with its token" in warning
+    assert elsewhere.startswith(f"cqi studio: from another machine: http://{socket.gethostname()}:")
+    assert elsewhere.rstrip().endswith(f"?token={token}")

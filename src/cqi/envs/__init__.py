@@ -15,11 +15,16 @@ observation="cartesian")``. Without ``import cqi``, ``gymnasium.make("cqi:cqi/Ro
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING, Any
+
 import gymnasium as gym
 
-from cqi.envs.robotnav import RobotNavEnv
+from cqi.core.lazy import submodules
 
-ENTRY_POINT = "cqi.envs.robotnav:RobotNavEnv"
+if TYPE_CHECKING:
+    from cqi.envs.robotnav import RobotNavEnv
+
+ENTRY_POINT = "cqi.envs.robotnav:RobotNavEnv"  # (imported by Gymnasium when one is made)
 PRESETS = {
     "cqi/RobotNav-v0": dict(action_set="paper", observation="polar", past_obstacle_flag=False, random_hole=False),
     "cqi/RobotNavA-v0": dict(action_set="authors", observation="polar", past_obstacle_flag=False, random_hole=False),
@@ -35,5 +40,17 @@ def register_envs() -> None:
 
 
 register_envs()
+
+
+_submodule = submodules("cqi.envs")
+
+
+def __getattr__(name: str) -> Any:
+    if name == "RobotNavEnv":  # imported when first used: its compiled dynamics load numba
+        from cqi.envs.robotnav import RobotNavEnv
+
+        return RobotNavEnv
+    return _submodule(name)  # (cqi.envs.compiled, ...)
+
 
 __all__ = ["PRESETS", "RobotNavEnv", "register_envs"]

@@ -10,6 +10,8 @@ policy is frozen; after an edit the two may disagree, and ``action`` is what the
 from __future__ import annotations
 
 import copy
+import hashlib
+import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -21,6 +23,7 @@ from cqi.core.actions import ActionSet
 from cqi.core.checks import check_seed
 from cqi.core.observations import as_observation
 from cqi.core.seeding import PREDICT_EXPLORE, explore_actions, resolve_seed, stream
+from cqi.core.text import escaped, unsafe_name_problem
 from cqi.core.tree import explore_action, leaf_of
 from cqi.errors import PolicyFormatError
 from cqi.policy.editing import Draft, as_index, as_threshold
@@ -191,19 +194,23 @@ class TreePolicy:
         "action_names", "nodes"}``; node 0 is the root. A policy acting in a Box action space adds
         its ``"action_set"`` and is version 2 (older readers refuse it rather than misread it)."""
         nodes: list[dict[str, Any]] = []
+        # (plain lists: a numpy scalar per field would make this several times slower)
+        feature, threshold = self.feature.tolist(), self.threshold.tolist()
+        left, right, action = self.children_left.tolist(), self.children_right.tolist(), self.action.tolist()
+        q, visits, known = self.q.tolist(), self.visits.tolist(), np.isfinite(self.visits).tolist()
         for n in range(self.n_nodes):
-            node: dict[str, Any] = {"id": n}
-            if self.feature[n] >= 0:
-                node.update(
-                    feature=int(self.feature[n]),
-                    threshold=float(self.threshold[n]),
-                    left=int(self.children_left[n]),
-                    right=int(self.children_right[n]),
-                )
+            if feature[n] >= 0:
+                node: dict[str, Any] = {
+                    "id": n,
+                    "feature": feature[n],
+                    "threshold": threshold[n],
+                    "left": left[n],
+                    "right": right[n],
+                }
             else:
-                node.update(q=[float(v) for v in self.q[n]], action=int(self.action[n]))
-            if np.isfinite(self.visits[n]):
-                node["visits"] = float(self.visits[n])
+                node = {"id": n, "q": q[n], "action": action[n]}
+            if known[n]:
+                node["visits"] = visits[n]
             nodes.append(node)
         out: dict[str, Any] = {
             "format": FORMAT,
@@ -448,15 +455,45 @@ class TreePolicy:
     def __repr__(self) -> str:
         return f"TreePolicy(n_nodes={self.n_nodes}, n_features={self.n_features}, n_actions={self.n_actions})"
 
+    def _tree_fields(self) -> tuple[np.ndarray, ...]:
+        """What ``to_dict()`` writes of the nodes, as arrays: tests at branches, Q values and
+        actions at leaves (zeros elsewhere), visits where known (NaN elsewhere)."""
+        branch = self.feature >= 0
+        return (
+            self.feature,
+            np.where(branch, self.threshold, 0.0),
+            np.where(branch, self.children_left, -1),
+            np.where(branch, self.children_right, -1),
+            np.where(branch[:, None], 0.0, self.q),
+            np.where(branch, -1, self.action),
+            np.where(np.isfinite(self.visits), self.visits, np.nan),
+        )
+
+    def digest(self) -> str:
+        """A SHA-256 of the tree and its names (what ``==`` compares): equal policies, equal
+        digests. Linear in the size of the tree, in array operations."""
+        actions = None if self.action_set is None else self.action_set.to_dict()
+        h = hashlib.sha256(json.dumps([self.feature_names, self.action_names, actions]).encode())
+        for array in self._tree_fields():
+            array = array + 0.0 if array.dtype.kind == "f" else array  # (-0.0 == 0.0: one digest)
+            h.update(np.ascontiguousarray(array).tobytes())
+            h.update(str(array.shape).encode())
+        return h.hexdigest()
+
     def __eq__(self, other: object) -> bool:
-        """The same tree: nodes (tests, leaves' actions, Q values, visits) and names. The
-        provenance in ``metadata`` is not compared (``to_dict()`` compares everything)."""
+        """The same tree: nodes (tests, leaves' actions, Q values, visits), names and action set,
+        as ``to_dict()`` writes them. The provenance in ``metadata`` is not compared."""
         if not isinstance(other, TreePolicy):
             return NotImplemented
-        mine, theirs = self.to_dict(), other.to_dict()
-        mine.pop("metadata", None)
-        theirs.pop("metadata", None)
-        return mine == theirs
+        if self.feature_names != other.feature_names or self.action_names != other.action_names:
+            return False
+        if self.action_set != other.action_set:
+            return False
+        if self.q.shape != other.q.shape or self.feature.shape != other.feature.shape:
+            return False
+        return all(
+            np.array_equal(a, b, equal_nan=True) for a, b in zip(self._tree_fields(), other._tree_fields(), strict=True)
+        )
 
     __hash__ = None  # type: ignore[assignment]
 
@@ -477,6 +514,49 @@ def validate_tree(p: TreePolicy) -> None:
     n_features = len(p.feature_names)
     if n_features < 1:
         raise PolicyFormatError("a policy needs at least one feature name")
+    for key in ("feature_names", "action_names"):
+        names = getattr(p, key)
+        bad = next((i for i, name in enumerate(names) if not isinstance(name, str)), None)
+        if bad is not None:
+            raise PolicyFormatError(f"{key}[{bad}] must be a string, got {type(names[bad]).__name__}")
+        problem = unsafe_name_problem(names, key)
+        if problem is not None:
+            raise PolicyFormatError(problem)
+    if not tree_is_sound(p, n_features, n_actions):
+        check_node_by_node(p, n_features, n_actions)
+
+
+def tree_is_sound(p: TreePolicy, n_features: int, n_actions: int) -> bool:
+    """Whether the arrays form one binary tree rooted at node 0, with sound leaves and branches
+    (what :func:`check_node_by_node` checks), in whole-array operations: every node but the root
+    has exactly one parent, and following parents from any node reaches the root (pointer
+    jumping: ``log2(n)`` steps of ``parent = parent[parent]``, so no cycle or orphan survives)."""
+    n = len(p.feature)
+    leaf = p.feature < 0
+    branch = ~leaf
+    if (p.feature[leaf] != -1).any() or (p.children_left[leaf] != -1).any() or (p.children_right[leaf] != -1).any():
+        return False
+    actions = p.action[leaf]
+    if (actions.size and (actions.min() < 0 or actions.max() >= n_actions)) or not np.isfinite(p.q[leaf]).all():
+        return False
+    if (p.feature[branch] >= n_features).any() or not np.isfinite(p.threshold[branch]).all():
+        return False
+    children = np.concatenate([p.children_left[branch], p.children_right[branch]])
+    if children.size and (children.min() < 1 or children.max() >= n):
+        return False
+    if not (np.bincount(children, minlength=n)[1:] == 1).all():  # (node 0 is no child: children are >= 1)
+        return False
+    parent = np.zeros(n, dtype=np.int64)  # the root is its own parent
+    parent[p.children_left[branch]] = np.flatnonzero(branch)
+    parent[p.children_right[branch]] = np.flatnonzero(branch)
+    for _ in range(max(1, int(n).bit_length())):
+        parent = parent[parent]
+    return bool((parent == 0).all())
+
+
+def check_node_by_node(p: TreePolicy, n_features: int, n_actions: int) -> None:
+    """Raise ``PolicyFormatError`` naming the first node at fault (in node order)."""
+    n = len(p.feature)
     parents = np.zeros(n, dtype=np.int64)
     for node in range(n):
         f = p.feature[node]
@@ -515,6 +595,7 @@ def validate_tree(p: TreePolicy) -> None:
         raise PolicyFormatError(
             f"node {int(np.flatnonzero(~seen)[0])} is not reachable from the root (a cycle or orphan)"
         )
+    raise AssertionError("tree_is_sound refused a tree that every node-by-node check accepts")  # pragma: no cover
 
 
 @dataclass(frozen=True)
@@ -539,7 +620,7 @@ class Step:
         value = f"{self.value:.6g}"
         if (float(value) < self.threshold) != self.went_left:  # rounding would put it on the wrong side
             value = repr(self.value)
-        seen = f"{self.feature_name} = {value}"
+        seen = f"{escaped(self.feature_name)} = {value}"
         return f"node {self.node}: {self.test} ({seen}) -> {self.side} to node {self.next_node}"
 
 
@@ -562,7 +643,7 @@ class Explanation:
 
     def __str__(self) -> str:
         tests = f"{len(self.steps)} test" + ("" if len(self.steps) == 1 else "s")
-        lines = [f"action {self.action} ({self.action_name}), chosen by leaf {self.leaf} after {tests}:"]
+        lines = [f"action {self.action} ({escaped(self.action_name)}), chosen by leaf {self.leaf} after {tests}:"]
         lines += [f"  {step}" for step in self.steps]
         lines.append(f"  leaf {self.leaf}: {self.leaf_label}")
         return "\n".join(lines)
