@@ -21,6 +21,7 @@ import urllib.error
 import urllib.request
 import warnings
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -892,3 +893,26 @@ def test_cqi_studio_beyond_loopback_asks_for_its_token_and_warns(main_policy):
     assert "with its token" in warning
     assert elsewhere.startswith(f"cqi studio: from another machine: http://{socket.gethostname()}:")
     assert elsewhere.rstrip().endswith(f"?token={token}")
+
+
+def test_a_continuous_policy_is_read_edited_evaluated_and_pictured(tmp_path):
+    """A Pendulum tree: leaves named by their torques, set to another torque of the set, evaluated
+    as cqi.evaluate evaluates it (compiled), its episode drawn."""
+    env = gym.make("Pendulum-v1")
+    agent = cqi.CQI(env.observation_space, env.action_space, seed=1, gamma=0.99, alpha=0.05, split_threshold_max=1.0)
+    agent.learn(env, 20_000)
+    path = tmp_path / "pendulum.json"
+    cqi.save_policy(agent.policy, path)
+    client = client_for(path)
+    state = ok(client.get("/api/state"))
+    assert state["env"]["compiled"] and state["policy"]["action_names"] == ["-2", "-1", "+0", "+1", "+2"]
+    leaf = next(n for n in state["policy"]["nodes"] if n["leaf"])
+    answer = ok(edit(client, edit="set_action", node=leaf["id"], action="+2", revision=0))
+    assert answer["state"]["policy"]["nodes"][leaf["id"]]["action_name"] == "+2"
+    edited = client.app.state.studio.session.current
+    assert edited.action_set == agent.policy.action_set
+    result = ok(client.post("/api/evaluate", json={"steps": 1000, "epsilon": 0.0, "seed": 3}))
+    assert result["edited"] == cqi.evaluate(edited, gym.make("Pendulum-v1"), steps=1000, epsilon=0.0, seed=3).to_dict()
+    if state["env"]["episodes"] is None:
+        episodes = ok(client.post("/api/episodes", json={"max_steps": 10}))
+        assert gif_frames(episodes["edited"]["gif"]) >= 2

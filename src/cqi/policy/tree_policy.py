@@ -48,6 +48,17 @@ def policy_act(feature, threshold, children_left, children_right, action, n_acti
     return action[leaf_of(feature, threshold, children_left, children_right, obs)]
 
 
+def values_of(action: Any) -> np.ndarray | None:
+    """An action given by its values: numbers, or text such as ``"2"`` or ``"0.5, -1"``; else None."""
+    if isinstance(action, str):
+        try:
+            return np.array([float(part) for part in action.replace("[", "").replace("]", "").split(",")])
+        except ValueError:
+            return None
+    value = np.asarray(action)
+    return value.astype(np.float64) if value.dtype.kind in "fiu" else None
+
+
 def default_names(prefix: str, n: int) -> list[str]:
     return [f"{prefix}{i}" for i in range(n)]
 
@@ -310,8 +321,11 @@ class TreePolicy:
         value: a number, or a list of numbers, that is one of the set's actions); ``ValueError``
         naming the choices."""
         choices = f"an index 0..{self.n_actions - 1} or a name ({', '.join(self.action_names)})"
-        if self.action_set is not None and not isinstance(action, (str, int, np.integer)):
-            found = self.action_set.index_of(action) if np.asarray(action).dtype.kind in "fiu" else None
+        if self.action_set is not None and not isinstance(action, (int, np.integer)):
+            if isinstance(action, str) and action in self.action_names:
+                return self.action_names.index(action)
+            value = values_of(action)
+            found = None if value is None else self.action_set.index_of(value)
             if found is None:
                 raise ValueError(f"action {action!r} is not one of this policy's actions; give {choices}")
             return found

@@ -68,7 +68,7 @@ class StudioEnv:
                 check_env(policy, env)
                 low, high = getattr(env.observation_space, "low", None), getattr(env.observation_space, "high", None)
                 env.reset(seed=0)  # (compiled twins are offered once the environment has been reset)
-                self.compiled = fused_chain(env) is not None
+                self.compiled = fused_chain(env, policy.action_set) is not None
                 self.robotnav = robotnav_world(env)
             except (ValueError, TypeError) as e:
                 self.no_env = f"{self.describe()} does not fit this policy: {one_line(e)}"
