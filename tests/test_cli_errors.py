@@ -126,18 +126,41 @@ def test_train_logs_its_episodes_and_draws_the_learning_curve(tmp_path, capsys):
 
 
 def test_without_a_seed_a_fresh_one_is_drawn_recorded_and_repeatable(tmp_path, capsys):
+    """The drawn seed is one a person can retype (63 bits: at most 19 digits, where 128 bits of
+    entropy printed as 39), the same in the printed line, metrics.json and the policy's record,
+    and passing it back repeats the run: the same policy file, byte for byte."""
+    args = ["train", "--env", "cqi/RobotNavA-v0", "--steps", "3000", "--eval-steps", "500", "--no-pictures",
+            "--restarts", "2"]  # fmt: skip
     runs = []
     for name in ("a", "b"):
-        assert main(["train", "--env", "cqi/RobotNavA-v0", "--steps", "3000", "--eval-steps", "500", "--no-pictures",
-                     "--out", str(tmp_path / name)]) == 0  # fmt: skip
+        assert main([*args, "--out", str(tmp_path / name)]) == 0
         runs.append(json.loads((tmp_path / name / "metrics.json").read_text()))
     assert runs[0]["seed"] != runs[1]["seed"]
     seed = runs[0]["seed"]
-    assert f"--seed {seed} repeats this run" in capsys.readouterr().out
-    assert main(["train", "--env", "cqi/RobotNavA-v0", "--steps", "3000", "--eval-steps", "500", "--no-pictures",
-                 "--seed", str(seed), "--out", str(tmp_path / "c")]) == 0  # fmt: skip
-    again = (tmp_path / "c" / "policy.json").read_text()
-    assert json.loads(again)["nodes"] == json.loads((tmp_path / "a" / "policy.json").read_text())["nodes"]
+    assert 0 <= seed < 2**63 and len(str(seed)) <= 19
+    printed = capsys.readouterr().out
+    assert f"seed {seed} (drawn; --seed {seed} repeats this run)" in printed
+    first = (tmp_path / "a" / "policy.json").read_text()
+    assert json.loads(first)["metadata"]["procedure"]["seed"] == seed == runs[0]["config"]["run"]["seed"]
+    assert main([*args, "--seed", str(seed), "--out", str(tmp_path / "c")]) == 0
+    assert (tmp_path / "c" / "policy.json").read_text() == first
+
+
+def test_seeds_drawn_in_python_are_63_bit_and_repeat_the_run():
+    import gymnasium as gym
+
+    import cqi
+    from cqi.core.seeding import resolve_seed
+
+    drawn = {resolve_seed(None) for _ in range(200)}
+    assert len(drawn) == 200 and all(0 <= s < 2**63 for s in drawn)
+    assert max(drawn) >= 2**62  # the top bit is used: 63 bits, not fewer
+    env = gym.make("cqi/RobotNavA-v0")
+    agent = cqi.CQI(env.observation_space, env.action_space)
+    assert 0 <= agent.seed < 2**63
+    result = cqi.evaluate(agent.policy, env, steps=300)
+    assert 0 <= result.seed < 2**63
+    assert cqi.evaluate(agent.policy, env, steps=300, seed=result.seed) == result
 
 
 @pytest.mark.parametrize(("delay", "cold"), [(0.15, False), (0.5, False), (2.0, False), (4.0, True)])

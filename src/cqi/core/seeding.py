@@ -18,9 +18,11 @@ using one never shifts another:
 ``DERIVE_PROBE``      the random steps that derived settings are measured on
 ====================  =========================================================================
 
-No seed (``None``) means fresh entropy from the operating system; the integer drawn is kept
-(``agent.seed``, ``Evaluation.seed``, the CLI's ``metrics.json``) so that any run can be
-repeated exactly by passing it back. The global numpy and ``random`` generators are never used.
+No seed (``None``) means a fresh seed drawn from the operating system's entropy: a 63-bit
+integer (at most 19 digits, small enough to read and retype, and an int64 for any consumer),
+which is kept (``agent.seed``, ``Evaluation.seed``, the CLI's ``metrics.json`` and its printed
+line) so that any run can be repeated exactly by passing it back. The global numpy and
+``random`` generators are never used.
 
 Exploration is epsilon-greedy from one uniform ``u`` per decision everywhere (training,
 evaluation, ``predict``): explore iff ``u < epsilon``, and then ``u / epsilon``, itself uniform on
@@ -43,9 +45,18 @@ RESTART = 8
 DERIVE_PROBE = 9
 
 
+SEED_BITS = 63
+"""Size of a drawn seed: 2**63 seeds are plenty to never repeat one, and it prints as at most 19 digits."""
+
+
 def resolve_seed(seed: int | None) -> int:
-    """``seed`` itself, or fresh entropy (a 128-bit integer) when it is None."""
-    return int(np.random.SeedSequence().entropy) if seed is None else int(seed)
+    """``seed`` itself, or, when it is None, a fresh seed in [0, 2**63): 63 bits of the 128 bits
+    of operating-system entropy a ``SeedSequence`` gathers (the seed is what is recorded and
+    repeats the run, so the run is a function of these 63 bits alone)."""
+    if seed is not None:
+        return int(seed)
+    state = np.random.SeedSequence().generate_state(1, np.uint64)[0]
+    return int(state) >> (64 - SEED_BITS)
 
 
 def stream(seed: int, purpose: int) -> np.random.Generator:
