@@ -29,9 +29,17 @@ def files_under(folder: Path) -> set[str]:
 
 
 CASES = [
-    (["train", "--max-episode-steps", "-1"], "--max-episode-steps must be a whole number >= 0"),
-    (["train", "--steps", "0"], "--steps must be a whole number >= 1"),
-    (["train", "--eval-steps", "-5"], "--eval-steps must be a whole number >= 1"),
+    (["train", "--max-episode-steps", "-1"], "--max-episode-steps must be a whole number in [0, 1000000000] (0: the"),
+    (["train", "--steps", "0"], "--steps must be a whole number in [1, 1000000000], got 0"),
+    (["train", "--eval-steps", "-5"], "--eval-steps must be a whole number in [1, 10000000], got -5"),
+    # sizes have maxima (a typo such as 1e15 once allocated an evaluation of 7 PiB)
+    (["train", "--steps", "10000000000"], "--steps must be a whole number in [1, 1000000000], got 10000000000"),
+    (["train", "--select-steps", "10000001"], "--select-steps must be a whole number in [1, 10000000], got 10000001"),
+    (["train", "--eval-steps", "10000001"], "--eval-steps must be a whole number in [1, 10000000], got 10000001"),
+    (["train", "--restarts", "101"], "--restarts must be a whole number in [1, 100], got 101"),
+    (["train", "--distill-leaves", "5000"], "--distill-leaves must be a whole number in [0, 4096] (0: no"),
+    (["train", "--epsilon-duration", "2000000000"], "--epsilon-duration must be a whole number in [0, 1000000000]"),
+    (["train", "--algo", "pyeatt", "--max-candidates-per-feature", "100000"], "in [1, 65536], got 100000"),
     (["train", "--epsilon-start", "1.5"], "--epsilon-start must be a probability"),
     (["train", "--eval-epsilon", "-0.1"], "--eval-epsilon must be a probability"),
     (["train", "--seed", "-1"], "--seed must be a whole number >= 0"),
@@ -45,9 +53,10 @@ CASES = [
     (["render", "{policy}", "--out", "{tmp}/missing/e.gif"], "the folder"),
     (["render", "{policy}", "--out", "{tmp}"], "is a folder; give a file name"),
     (["render", "{policy}", "--out", "{tmp}/e.mp4"], "give a file ending in .gif or .png"),
-    (["eval", "{policy}", "--steps", "0"], "argument --steps: must be >= 1"),
+    (["eval", "{policy}", "--steps", "0"], "argument --steps: must be a whole number in [1, 10000000], got 0"),
+    (["eval", "{policy}", "--steps", "1000000000000000"], "argument --steps: must be a whole number in [1, 10000000]"),
     (["eval", "{policy}", "--epsilon", "2"], "argument --epsilon: must be in [0, 1]"),
-    (["eval", "{policy}", "--max-episode-steps", "-1"], "argument --max-episode-steps: must be >= 0"),
+    (["eval", "{policy}", "--max-episode-steps", "-1"], "argument --max-episode-steps: must be a whole number in [0,"),
     (["eval", "{bare}"], "the policy does not record its environment; give --env"),
     (["eval", "{policy}", "--env", "cqi/RobotNavA-v0"], "does not match the policy's"),
     (["edit", "{policy}", "--simplify", "--out", "{tmp}"], "is a folder; give a file name"),
@@ -60,8 +69,17 @@ CASES = [
 ]
 
 
+def no_work(*args, **kwargs):
+    raise AssertionError("the command started its work: the mistake was not caught before")
+
+
 @pytest.mark.parametrize(("argv", "message"), CASES)
-def test_each_mistake_is_one_line_exit_2_and_writes_nothing(argv, message, cartpole_policy, tmp_path, capsys):
+def test_each_mistake_is_one_line_exit_2_and_writes_nothing(
+    argv, message, cartpole_policy, tmp_path, capsys, monkeypatch
+):
+    import cqi.cli.run_commands
+
+    monkeypatch.setattr(cqi.cli.run_commands, "run_procedure", no_work)  # (a missed bound fails fast)
     bare = tmp_path / "bare.json"
     data = json.loads(cartpole_policy.read_text())
     data.pop("metadata")

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import re
+import subprocess
+import sys
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -18,6 +22,7 @@ from cqi.learners.presets import (
     NONE,
     PROBE_STEPS,
     THRESHOLD_SHARE,
+    PresetEnvWarning,
     derived_preset,
     parse_preset,
     preset_for,
@@ -116,7 +121,7 @@ def test_preset_names_and_errors():
         parse_preset("x", {"env": "CartPole-v1", "schedule": {"epsilon_start": "high"}})
     with pytest.raises(ValueError, match="preset 'x': params must be a table, got 'gamma'"):
         parse_preset("x", {"env": "CartPole-v1", "params": "gamma"})
-    with pytest.raises(ValueError, match=re.escape("procedure.restarts must be a whole number >= 1, got 0")):
+    with pytest.raises(ValueError, match=re.escape("procedure.restarts must be a whole number in [1, 100], got 0")):
         parse_preset("x", {"env": "CartPole-v1", "procedure": {"restarts": 0}})
     with pytest.raises(ValueError, match=re.escape("procedure.keep_best must be true or false, got 1")):
         parse_preset("x", {"env": "CartPole-v1", "procedure": {"keep_best": 1}})
@@ -178,3 +183,153 @@ def test_derived_settings_do_not_depend_on_the_runs_seed():
     b = cqi.CQI.from_preset("cqi/RobotNavA-v0", preset=DERIVED, seed=1)
     assert a.preset.params == b.preset.params == derived_preset("cqi/RobotNavA-v0", seed=0).params
     assert derived_preset("cqi/RobotNavA-v0", seed=1).params != a.preset.params  # the probe's seed matters
+
+
+# -- bounds, preset files and what a wrong --preset is ---------------------------------------------
+SIZES = [  # (setting, a value past its bound, the bound's words, the largest value allowed)
+    ("select_steps", 10**15, "must be a whole number in [1, 10000000], got 1000000000000000", 10_000_000),
+    ("steps", 10**15, "must be a whole number in [1, 1000000000], got 1000000000000000", 1_000_000_000),
+    ("restarts", 10**6, "must be a whole number in [1, 100], got 1000000", 100),
+    ("distill_leaves", 10**6, "must be a whole number in [0, 4096] (0: no distillation), got 1000000", 4096),
+    ("epsilon_duration", 10**15, "must be a whole number in [0, 1000000000], got 1000000000000000", 1_000_000_000),
+]
+
+
+@pytest.mark.parametrize(("name", "value", "words", "largest"), SIZES)
+def test_every_size_has_one_bound_in_presets_procedures_train_and_flags(
+    name, value, words, largest, tmp_path, capsys, monkeypatch
+):
+    """The same rule, and the same words, wherever the setting is given; a value at the bound
+    is taken (``1e15`` once gave a 44-line MemoryError)."""
+    import cqi.cli.run_commands
+    import cqi.experiments.procedure
+    from cqi.experiments.procedure import Procedure
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("training started: the bound was not applied")
+
+    monkeypatch.setattr(cqi.experiments.procedure, "run_procedure", no_training)
+    monkeypatch.setattr(cqi.cli.run_commands, "run_procedure", no_training)
+
+    if name != "epsilon_duration":  # (a preset sets it through schedule.epsilon_fraction)
+        table = {"train_steps": value} if name == "steps" else {"procedure": {name: value}}
+        with pytest.raises(ValueError, match=re.escape(words)):
+            parse_preset("x", {"env": "CartPole-v1", **table})
+        ok = {"train_steps": largest} if name == "steps" else {"procedure": {name: largest}}
+        parse_preset("x", {"env": "CartPole-v1", **ok})
+    with pytest.raises(ValueError, match=re.escape(f"{name} {words}")):
+        Procedure(**{name: value})
+    Procedure(**{name: largest})
+    with pytest.raises(ValueError, match=re.escape(f"{name} {words}")):
+        cqi.train("CartPole-v1", seed=0, **{name: value})
+    flag = "--" + name.replace("_", "-")
+    assert main(["train", "--env", "CartPole-v1", flag, str(value), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert err == f"cqi: error: {flag} {words}\n"
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_preset_file_that_sets_a_size_past_its_bound_is_one_line_before_any_work(tmp_path, capsys, monkeypatch):
+    import cqi.cli.run_commands
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("training started: the bound was not applied")
+
+    monkeypatch.setattr(cqi.cli.run_commands, "run_procedure", no_training)
+    path = tmp_path / "big.toml"
+    path.write_text(
+        '[big]\nenv = "CartPole-v1"\ntrain_steps = 1000\n[big.procedure]\nselect_steps = 1000000000000000\n'
+    )
+    assert main(["train", "--env", "CartPole-v1", "--preset", str(path), "--out", str(tmp_path / "r")]) == 2
+    out, err = capsys.readouterr()
+    assert out == "" and err == (
+        f"cqi: error: --preset: {path}: preset 'big': procedure.select_steps must be a whole number in "
+        "[1, 10000000], got 1000000000000000\n"
+    )
+
+
+def run_train(*args: str, timeout: float = 60) -> subprocess.CompletedProcess:
+    """``cqi train`` in a subprocess (a hang fails the test instead of hanging it)."""
+    return subprocess.run([sys.executable, "-m", "cqi.cli", "train", *args], capture_output=True, text=True,
+                          timeout=timeout)  # fmt: skip
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no named pipes")
+def test_a_named_pipe_as_preset_file_is_refused_without_blocking(tmp_path):
+    fifo = tmp_path / "x.toml"
+    os.mkfifo(fifo)
+    done = run_train("--env", "CartPole-v1", "--preset", str(fifo), "--out", str(tmp_path / "r"), timeout=30)
+    assert done.returncode == 2
+    assert done.stderr == f"cqi: error: --preset: the preset file {fifo} is a named pipe (FIFO), not a regular file\n"
+
+
+def test_preset_files_nested_too_deep_too_large_or_not_text_are_one_line(tmp_path):
+    deep = tmp_path / "deep.toml"
+    deep.write_text('[p]\nenv = "CartPole-v1"\n[p.params]\nx = ' + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(ValueError, match="nests values deeper than its parser reads"):
+        preset_for("CartPole-v1", name=str(deep))
+    large = tmp_path / "large.toml"
+    large.write_text('[p]\nenv = "CartPole-v1"\nnote = "' + "x" * 2**20 + '"\n')
+    with pytest.raises(ValueError, match=f"{re.escape(str(large))} holds more than 1048576 bytes"):
+        preset_for("CartPole-v1", name=str(large))
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(b"\xff\xfe[p]\n")
+    with pytest.raises(ValueError, match="is not UTF-8 text"):
+        preset_for("CartPole-v1", name=str(binary))
+    folder = tmp_path / "folder.toml"
+    folder.mkdir()
+    with pytest.raises(ValueError, match="is a folder, not a regular file"):
+        preset_for("CartPole-v1", name=str(folder))
+    digits = tmp_path / "digits.toml"
+    digits.write_text('[p]\nenv = "CartPole-v1"\ntrain_steps = ' + "9" * 5000 + "\n")
+    with pytest.raises(ValueError, match="is not valid TOML"):
+        preset_for("CartPole-v1", name=str(digits))
+    done = run_train("--env", "CartPole-v1", "--preset", str(deep), "--out", str(tmp_path / "r"))
+    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "RecursionError" not in done.stderr
+
+
+def test_a_file_that_is_not_a_preset_file_is_named_as_such(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    Path("notes.txt").write_text("my notes\n")
+    assert main(["train", "--env", "CartPole-v1", "--preset", "notes.txt", "--out", "r"]) == 2
+    assert capsys.readouterr().err == (
+        "cqi: error: --preset: notes.txt is a file, not a preset name; a preset file is TOML and its name ends in "
+        ".toml (--preset FILE.toml or FILE.toml:NAME)\n"
+    )
+    with pytest.raises(ValueError, match=r"no preset 'nope\.txt'; the shipped ones are"):
+        preset_for("CartPole-v1", name="nope.txt")  # no such file: an unknown name
+
+
+def test_a_named_preset_of_a_file_is_checked_alone(tmp_path):
+    """``other.toml:nope`` says there is no ``nope`` (not what is wrong with another table), and a
+    good table is usable beside a broken one; the broken one is named when it is asked for."""
+    path = tmp_path / "other.toml"
+    path.write_text('[good]\nenv = "CartPole-v1"\ntrain_steps = 2000\n[bad]\nenv = "CartPole-v1"\ncolour = 1\n')
+    with pytest.raises(ValueError, match=f"^{re.escape(str(path))} has no preset 'nope'; it has bad, good$"):
+        preset_for("CartPole-v1", name=f"{path}:nope")
+    assert preset_for("CartPole-v1", name=f"{path}:good").train_steps == 2000
+    with pytest.raises(ValueError, match=re.escape(f"{path}: preset 'bad': unknown keys ['colour']")):
+        preset_for("CartPole-v1", name=f"{path}:bad")
+    with pytest.raises(ValueError, match=re.escape("holds 2 presets (good, bad): name one as")):
+        preset_for("CartPole-v1", name=str(path))
+
+
+def test_a_preset_made_for_another_environment_is_said_in_one_line(tmp_path, capsys):
+    """Warned, not refused: the settings of one task are a fair experiment on another (the README
+    runs the paper's RobotNav settings on CartPole), and what cannot apply the learner refuses."""
+    args = ["--steps", "2000", "--eval-steps", "500", "--seed", "0", "--no-pictures", "--no-log-episodes"]
+    assert main(["train", "--env", "CartPole-v1", "--preset", "cqi/RobotNavA-v0", *args,
+                 "--out", str(tmp_path / "r")]) == 0  # fmt: skip
+    out, err = capsys.readouterr()
+    assert err == (
+        "cqi train: warning: preset 'cqi/RobotNavA-v0' was made for cqi/RobotNavA-v0, not CartPole-v1: its settings "
+        "were chosen there and may not fit CartPole-v1 (its own preset: leave --preset out)\n"
+    )
+    assert out.startswith("preset 'cqi/RobotNavA-v0' (presets.toml")
+    assert main(["train", "--env", "MountainCar-v0", "--preset", "CartPole-v1", *args,
+                 "--out", str(tmp_path / "m")]) == 0  # fmt: skip
+    assert "(settings derived from it: --preset derived)" in capsys.readouterr().err
+    assert main(["train", "--env", "CartPole-v1", *args, "--out", str(tmp_path / "own")]) == 0
+    assert capsys.readouterr().err == ""  # its own preset: no word
+    with pytest.warns(PresetEnvWarning, match="was made for cqi/RobotNavA-v0, not CartPole-v1"):
+        preset_for("CartPole-v1", name="cqi/RobotNavA-v0")

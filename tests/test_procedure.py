@@ -84,7 +84,7 @@ def test_distillation_keeps_within_its_budget():
 
 @pytest.mark.parametrize(
     ("field", "value", "message"),
-    [("restarts", 0, "restarts must be a whole number >= 1"), ("algo", "dqn", "algo must be one of"),
+    [("restarts", 0, r"restarts must be a whole number in \[1, 100\]"), ("algo", "dqn", "algo must be one of"),
      ("distill_leaves", -1, "distill_leaves must be"), ("epsilon_end", 2.0, "epsilon_end must be a probability"),
      ("select_epsilon", -0.1, "select_epsilon must be a probability")],
 )  # fmt: skip

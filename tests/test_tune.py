@@ -6,6 +6,7 @@ command can be called wrongly."""
 from __future__ import annotations
 
 import csv
+import os
 import re
 import signal
 import sqlite3
@@ -355,9 +356,11 @@ def test_the_procedure_is_fixed_and_searched_like_a_hyperparameter():
     assert space.dims["select_steps"].choices == (1000, 5000)
     assert SearchSpace.build("cqi", [], ["keep_best=true,false"]).dims["keep_best"].choices == (True, False)
     for bad, message in (
-        ("restarts=0", "restarts must be a whole number >= 1"),
+        ("restarts=0", r"restarts must be a whole number in \[1, 100\]"),
+        ("restarts=101", r"--fix restarts=101: restarts must be a whole number in \[1, 100\], got 101"),
+        ("select_steps=1000000000000000", r"select_steps must be a whole number in \[1, 10000000\]"),
         ("keep_best=maybe", "keep_best takes true or false"),
-        ("distill_leaves=-1", "distill_leaves must be a whole number >= 0"),
+        ("distill_leaves=-1", r"distill_leaves must be a whole number in \[0, 4096\]"),
         ("restarts=1.5", "restarts takes a whole number"),
         ("select_epsilon=2", "select_epsilon must be a probability"),
     ):
@@ -510,6 +513,7 @@ def work(tmp_path, monkeypatch):
     with sqlite3.connect(tmp_path / "foreign.sqlite") as db:
         db.execute("CREATE TABLE things (x)")
     (tmp_path / "bad.toml").write_text("this is = = not toml\n")
+    (tmp_path / "deep.toml").write_text("x = " + "[" * 5000 + "]" * 5000 + "\n")
     return tmp_path
 
 
@@ -522,7 +526,10 @@ BASE = ["tune", "--trials", "2", "--seeds", "1", "--steps", "1000", "--eval-step
     [
         (["--trials", "0"], "argument --trials: must be >= 1, got 0"),
         (["--seeds", "x"], "argument --seeds: must be a whole number"),
-        (["--steps", "0"], "argument --steps: must be >= 1"),
+        (["--steps", "0"], "argument --steps: must be a whole number in [1, 1000000000], got 0"),
+        (["--steps", "1000000000000000"], "argument --steps: must be a whole number in [1, 1000000000]"),
+        (["--eval-steps", "100000000"], "argument --eval-steps: must be a whole number in [1, 10000000]"),
+        (["--eval-max-episode-steps", "-1"], "argument --eval-max-episode-steps: must be a whole number in [0,"),
         (["--eval-epsilon", "2"], "argument --eval-epsilon: must be in [0, 1]"),
         (["--jobs", "0"], "argument --jobs: must be >= 1"),
         (["--algo", "dqn"], "argument --algo: invalid choice: 'dqn'"),
@@ -549,6 +556,7 @@ BASE = ["tune", "--trials", "2", "--seeds", "1", "--steps", "1000", "--eval-step
         (["--pick", "best", "--preset-out", "p.txt"], "--preset-out p.txt: give a file ending in .toml"),
         (["--pick", "best", "--preset-out", "bad.toml"], "--preset-out bad.toml: is not valid TOML"),
         (["--pick", "best", "--preset-out", "nowhere/p.toml"], "--preset-out nowhere/p.toml: the folder nowhere"),
+        (["--pick", "best", "--preset-out", "deep.toml"], "--preset-out deep.toml: is not TOML its parser reads"),
         (["--confirm-seeds", "2"], "--confirm-seeds needs --pick"),
         (["--out", "afile"], "--out afile: is a file, not a folder"),
         (["--eval-steps", "500"], "--eval-steps 500 is below the evaluation episodes' cap of 1000 steps"),
@@ -557,13 +565,28 @@ BASE = ["tune", "--trials", "2", "--seeds", "1", "--steps", "1000", "--eval-step
         (["--timeout", "0"], "--timeout must be a number of seconds > 0"),
     ],
 )
-def test_wrong_calls(work, capsys, extra, expected):
+def test_wrong_calls(work, capsys, monkeypatch, extra, expected):
+    import cqi.experiments.tune
+
+    def no_study(*args, **kwargs):
+        raise AssertionError("the study started: the mistake was not caught before")
+
+    monkeypatch.setattr(cqi.experiments.tune, "run_tune", no_study)
     before = tree(work)
     code = main([*BASE, *extra])
     out, err = capsys.readouterr()
     assert code == 2 and out == "" and err.count("\n") == 1, (code, out, err)
     assert re.match(r"cqi( tune)?: error: ", err) and expected in err, err
     assert tree(work) == before
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no named pipes")
+def test_a_named_pipe_as_preset_out_is_refused_without_blocking(tmp_path):
+    os.mkfifo(tmp_path / "pipe.toml")
+    args = cli(*BASE[1:], "--pick", "best", "--preset-out", "pipe.toml")
+    done = subprocess.run(args, capture_output=True, text=True, cwd=tmp_path, timeout=60)
+    assert done.returncode == 2
+    assert done.stderr == "cqi: error: --preset-out pipe.toml is a named pipe (FIFO), not a regular file\n"
 
 
 def test_a_study_keeps_its_protocol(work, capsys):

@@ -17,6 +17,7 @@ import gymnasium as gym
 from cqi.cli.config import TrainConfig, cli_fields, flag
 from cqi.envs.making import EnvChoice
 from cqi.learners.base import TreeLearner, learner_classes
+from cqi.learners.presets import setting_problem
 from cqi.training.records import Evaluation
 
 
@@ -47,6 +48,24 @@ def at_least(low: int) -> Any:
         return value
 
     parse.__name__ = f"whole number >= {low}"
+    return parse
+
+
+def setting(name: str) -> Any:
+    """An argparse ``type`` for a whole-number setting under the rule presets and ``cqi train``
+    use (:func:`cqi.learners.presets.setting_problem`: "must be a whole number in [1, N]")."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = text
+        problem = setting_problem(name, value)
+        if problem:
+            raise argparse.ArgumentTypeError(problem)
+        return int(value)
+
+    parse.__name__ = name
     return parse
 
 

@@ -17,6 +17,13 @@ from functools import cache
 from typing import Any
 
 from cqi.experiments.procedure import Procedure
+from cqi.learners.presets import (
+    PROBABILITY_SETTINGS,
+    RUN_PROBABILITY_SETTINGS,
+    RUN_WHOLE_SETTINGS,
+    WHOLE_SETTINGS,
+    setting_problem,
+)
 
 
 @cache
@@ -130,22 +137,15 @@ class TrainConfig(Procedure):
     """write every training episode (step, return, length, tree size) to episodes.csv, and learning_curve.png"""
 
     def __post_init__(self) -> None:
-        # Checked here, with the flags' names, before anything runs.
-        wholes = (
-            ("steps", 1), ("eval_steps", 1), ("epsilon_duration", 0), ("max_episode_steps", 0),
-            ("restarts", 1), ("select_steps", 1), ("distill_leaves", 0),
-        )  # fmt: skip
-        for name, low in wholes:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                extra = " (0: the environment's own limit)" if name == "max_episode_steps" else ""
-                raise ValueError(f"{flag(name)} must be a whole number >= {low}{extra}, got {value!r}")
-        for name in ("epsilon_start", "epsilon_end", "eval_epsilon", "select_epsilon"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
-                raise ValueError(f"{flag(name)} must be a probability in [0, 1], got {value!r}")
-        if self.seed is not None and self.seed < 0:
-            raise ValueError(f"--seed must be a whole number >= 0, got {self.seed}")
+        # Checked here, with the flags' names, before anything runs, by the rule presets and
+        # Procedure use (cqi.learners.presets.setting_problem).
+        names = (*WHOLE_SETTINGS, *RUN_WHOLE_SETTINGS, *PROBABILITY_SETTINGS, *RUN_PROBABILITY_SETTINGS)
+        for name in names:
+            problem = setting_problem(name, getattr(self, name))
+            if problem:
+                raise ValueError(f"{flag(name)} {problem}")
+        if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0):
+            raise ValueError(f"--seed must be a whole number >= 0, got {self.seed!r}")
         super().__post_init__()
 
     @property

@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from cqi.cli.common import LEARNERS, UsageError, at_least, output_file, probability
+from cqi.cli.common import LEARNERS, UsageError, at_least, output_file, probability, setting
 from cqi.experiments.config import load_experiment
 from cqi.experiments.reproduce import reproduce
 from cqi.experiments.results import render
@@ -331,14 +331,16 @@ def add_tune_command(sub: argparse._SubParsersAction) -> None:
     g = tune.add_argument_group("budget and protocol")
     g.add_argument("--trials", type=at_least(1), default=50, help="COMPLETE trials the study should hold (default: 50)")
     g.add_argument("--seeds", type=at_least(1), default=5, help="training seeds per trial (default: 5)")
-    g.add_argument("--steps", type=at_least(1), default=500_000, help="training steps per seed (default: 500000)")
-    g.add_argument("--eval-steps", type=at_least(1), default=50_000, help="evaluation steps per seed (default: 50000)")
+    g.add_argument("--steps", type=setting("steps"), default=500_000, help="training steps per seed (default: 500000)")
+    g.add_argument(
+        "--eval-steps", type=setting("eval_steps"), default=50_000, help="evaluation steps per seed (default: 50000)"
+    )
     g.add_argument(
         "--eval-epsilon", type=probability, default=0.0,
         help="exploration rate of the evaluations (default: 0, greedy; the paper's protocol: 0.05)",
     )  # fmt: skip
     g.add_argument(
-        "--eval-max-episode-steps", type=at_least(0), default=None, metavar="N",
+        "--eval-max-episode-steps", type=setting("max_episode_steps"), default=None, metavar="N",
         help="cut evaluation episodes after N steps (default: the environment's own limit, or 1000 without one; "
         "0: the environment's own limit)",
     )  # fmt: skip

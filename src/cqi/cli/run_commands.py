@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +24,7 @@ from cqi.cli.common import (
     output_file,
     probability,
     progress_default,
+    setting,
     with_flags,
 )
 from cqi.cli.config import TrainConfig, add_arguments, cli_fields, flag
@@ -31,7 +34,7 @@ from cqi.envs.reference import ShortestPath, TowardGoal
 from cqi.envs.robotnav import RobotNavEnv
 from cqi.experiments.procedure import Outcome, Procedure, run_procedure
 from cqi.files import save_figure, write_text
-from cqi.learners.presets import Preset, preset_for
+from cqi.learners.presets import Preset, PresetEnvWarning, mismatch_words, preset_for
 from cqi.plots.curves import plot_learning_curve
 from cqi.plots.episodes import record_episode, save_frames
 from cqi.policy.io import load_policy, save_policy
@@ -51,7 +54,9 @@ def train_settings(args: argparse.Namespace) -> tuple[TrainConfig, Preset, dict[
     given["seed"] = resolve_seed(given.get("seed"))  # drawn once: the derived settings' probe uses it too
     EnvChoice(env_id).make()  # (an unknown id fails here, naming --env)
     try:
-        preset = preset_for(env_id, algo, given.get("preset"))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PresetEnvWarning)  # cmd_train says it in one line
+            preset = preset_for(env_id, algo, given.get("preset"))
     except ValueError as e:
         raise UsageError(f"--preset: {e}") from None
     try:
@@ -77,6 +82,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     out = output_dir("--out", run.out)  # made once every argument is known to be good
     given = [flag(name) for name in settings_given(args)]
     print(preset.describe() + (f"; flags given: {', '.join(given)}" if given else ""))
+    if preset.env != run.env:
+        print(f"cqi train: warning: {mismatch_words(preset, run.env)}", file=sys.stderr)
     log = EpisodeLog()
     started = time.perf_counter()
     outcome = run_procedure(
@@ -257,11 +264,11 @@ def add_commands(sub: Any) -> None:
         "eval", help="evaluate a saved or a reference policy", description="Evaluate a policy without learning."
     )
     add_policy_arguments(ev)
-    ev.add_argument("--steps", type=at_least(1), default=50_000, help="evaluation steps (default: 50000)")
+    ev.add_argument("--steps", type=setting("eval_steps"), default=50_000, help="evaluation steps (default: 50000)")
     ev.add_argument("--epsilon", type=probability, default=0.05, help="exploration rate (default: 0.05)")
     ev.add_argument(
         "--max-episode-steps",
-        type=at_least(0),
+        type=setting("max_episode_steps"),
         default=0,
         help="cut episodes after this many steps (0: the environment's own limit)",
     )

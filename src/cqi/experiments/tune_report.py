@@ -33,7 +33,8 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
-from cqi.files import save_figure, write_text
+from cqi.files import UnreadableFile, read_regular, save_figure, write_text
+from cqi.learners.presets import MAX_PRESET_FILE_BYTES
 
 
 # -- rows ------------------------------------------------------------------------------------
@@ -390,16 +391,22 @@ def header_key(line: str) -> str | None:
 
 
 def read_presets(path: Path, flag: str = "--preset-out") -> str:
-    """The preset file's text ("" if missing), checked to be TOML."""
+    """The preset file's text ("" if missing), checked to be TOML; read as ``--preset`` reads
+    preset files (a regular file of at most 1 MiB: a pipe is refused, never opened)."""
     if not path.exists():
         return ""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_regular(path, MAX_PRESET_FILE_BYTES).decode("utf-8")
         tomllib.loads(text)
-    except (OSError, UnicodeDecodeError) as e:
+    except UnreadableFile as e:
+        raise ValueError(f"{flag} {e}") from None
+    except UnicodeDecodeError as e:
         raise ValueError(f"{flag} {path}: cannot read it ({e})") from None
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{flag} {path}: is not valid TOML ({e}); fix or move it") from None
+    except (RecursionError, ValueError) as e:  # nesting too deep; an integer of too many digits
+        why = "values nested too deep" if isinstance(e, RecursionError) else str(e)[:120]
+        raise ValueError(f"{flag} {path}: is not TOML its parser reads ({why}); fix or move it") from None
     return text
 
 

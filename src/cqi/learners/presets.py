@@ -25,13 +25,20 @@ rules stated below, instead of the paper's RobotNav constants:
 * **candidates from the data** (a memory of 128 states per leaf) and at most 63 nodes;
 * training ``max(1_000_000, 1_000 * H)`` steps, four times from different seeds (restarts),
   exploration decaying over the first 10 % of each, and the best tree seen kept (judged after
-  every chunk of 32,768 steps on ``max(10_000, 20 * H)`` greedy steps of separate episodes).
+  every chunk of 32,768 steps on ``max(10_000, 20 * H)`` greedy steps of separate episodes);
+  both within the bounds every run has (:data:`MAX_STEPS`, :data:`MAX_EVAL_STEPS`).
+
+Every size a preset, a flag or ``cqi.train(...)`` sets is bounded, by one rule
+(:func:`setting_problem`; the learners' own settings by their config classes), and a preset file
+is read only if it is a small regular file (:func:`preset_file_tables`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import warnings
 from dataclasses import dataclass, field
 from functools import cache
 from importlib import resources
@@ -42,6 +49,7 @@ import numpy as np
 import tomllib
 
 from cqi.core.seeding import DERIVE_PROBE, stream
+from cqi.files import UnreadableFile, read_regular
 from cqi.training.schedules import LinearSchedule
 
 PRESET_FILE = "presets.toml"
@@ -117,12 +125,15 @@ def parse_preset(name: str, table: Any) -> Preset:
         raise ValueError(f"{where}: unknown keys {unknown} (known: {list(TOP_KEYS)})")
     from cqi.learners.base import learner_classes
 
+    for key in ("env", "algo", "made_by", "note"):
+        if key in table and not isinstance(table[key], str):
+            raise ValueError(f"{where}: {key} must be a string, got {shown(table[key])}")
     algo = table.get("algo", "cqi")
     if algo not in learner_classes():
         raise ValueError(f"{where}: algo must be one of {sorted(learner_classes())}, got {algo!r}")
     for key in ("params", "schedule", "procedure"):
         if not isinstance(table.get(key, {}), dict):
-            raise ValueError(f"{where}: {key} must be a table, got {table[key]!r}")
+            raise ValueError(f"{where}: {key} must be a table, got {shown(table[key])}")
     params = dict(table.get("params", {}))
     try:
         learner_classes()[algo].config_class(**params)
@@ -133,7 +144,7 @@ def parse_preset(name: str, table: Any) -> Preset:
         raise ValueError(f"{where}: schedule takes {list(SCHEDULE_KEYS)}, got {sorted(schedule)}")
     for key, value in schedule.items():
         if not is_real(value) or not 0.0 <= value <= 1.0:
-            raise ValueError(f"{where}: schedule.{key} must be a number in [0, 1], got {value!r}")
+            raise ValueError(f"{where}: schedule.{key} must be a number in [0, 1], got {shown(value)}")
     procedure = dict(table.get("procedure", {}))
     if not set(procedure) <= set(PROCEDURE_KEYS):
         raise ValueError(f"{where}: procedure takes {list(PROCEDURE_KEYS)}, got {sorted(procedure)}")
@@ -142,13 +153,13 @@ def parse_preset(name: str, table: Any) -> Preset:
         if problem:
             raise ValueError(f"{where}: procedure.{key} {problem}")
     steps = table.get("train_steps", 500_000)
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"{where}: train_steps must be a whole number >= 1, got {steps!r}")
+    problem = setting_problem("steps", steps)
+    if problem:
+        raise ValueError(f"{where}: train_steps {problem}")
     measured = table.get("measured", "")
     return Preset(
-        name, str(table.get("env", name)), algo, params, steps, schedule, procedure,
-        str(table.get("made_by", "")), measured if isinstance(measured, str) else str(measured),
-        str(table.get("note", "")),
+        name, table.get("env", name), algo, params, steps, schedule, procedure, table.get("made_by", ""),
+        measured if isinstance(measured, str) else str(measured), table.get("note", ""),
     )  # fmt: skip
 
 
@@ -157,23 +168,55 @@ def is_real(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-WHOLE_SETTINGS = {"steps": 1, "epsilon_duration": 0, "restarts": 1, "select_steps": 1, "distill_leaves": 0}
+def shown(value: Any) -> str:
+    """``value`` for an error message: its repr, cut to 60 characters (an integer too long to
+    print is given by its size)."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10**30:
+        return f"an integer of {value.bit_length()} bits"
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+# Bounds of every size a run takes: beyond them the work or memory is not a run's (an evaluation
+# keeps every step's reward: 10 million steps are about 90 MB; a procedure keeps every restart's
+# learner), and a typo (1e15) must be refused, not allocated.
+MAX_STEPS = 1_000_000_000
+"""Training steps of one learner (also exploration's decay and an episode's cut): minutes fused, hours generic."""
+MAX_EVAL_STEPS = 10_000_000
+"""Steps of one evaluation or judgement (select_steps, cqi train --eval-steps, cqi eval --steps)."""
+MAX_RESTARTS = 100
+"""Learners one procedure trains (all of them are kept in memory until it ends)."""
+MAX_DISTILL_LEAVES = 4096
+"""Leaves of a distilled tree (8191 nodes, far past what a person reads)."""
+
+WHOLE_SETTINGS = {
+    "steps": (1, MAX_STEPS), "epsilon_duration": (0, MAX_STEPS), "restarts": (1, MAX_RESTARTS),
+    "select_steps": (1, MAX_EVAL_STEPS), "distill_leaves": (0, MAX_DISTILL_LEAVES),
+}  # fmt: skip
+"""The whole-number settings of a training procedure (a preset's [procedure] and train_steps), with their bounds."""
 PROBABILITY_SETTINGS = ("epsilon_start", "epsilon_end", "select_epsilon")
+RUN_WHOLE_SETTINGS = {"eval_steps": (1, MAX_EVAL_STEPS), "max_episode_steps": (0, MAX_STEPS)}
+"""Whole-number settings of a run beyond its procedure (cqi train, cqi eval, cqi tune), same rule."""
+RUN_PROBABILITY_SETTINGS = ("eval_epsilon",)
+ZERO_MEANS = {"distill_leaves": "no distillation", "max_episode_steps": "the environment's own limit"}
 
 
 def setting_problem(name: str, value: Any) -> str | None:
-    """What is wrong with the value of a training-procedure setting ("must be ..., got ..."), or
-    None; the one rule for presets and ``cqi.experiments.procedure.Procedure``."""
-    if name in WHOLE_SETTINGS:
-        low = WHOLE_SETTINGS[name]
-        ok, wanted = is_real(value) and isinstance(value, int) and value >= low, f"a whole number >= {low}"
-    elif name in PROBABILITY_SETTINGS:
+    """What is wrong with the value of a training or evaluation setting ("must be a whole number
+    in [1, 100], got 0"), or None: the one rule for presets, ``Procedure`` (so ``cqi.train``),
+    ``cqi train``'s flags and the step flags of ``cqi eval`` and ``cqi tune``."""
+    bounds = WHOLE_SETTINGS.get(name) or RUN_WHOLE_SETTINGS.get(name)
+    if bounds is not None:
+        low, high = bounds
+        ok = is_real(value) and isinstance(value, int) and low <= value <= high
+        wanted = f"a whole number in [{low}, {high}]" + (f" (0: {ZERO_MEANS[name]})" if name in ZERO_MEANS else "")
+    elif name in PROBABILITY_SETTINGS or name in RUN_PROBABILITY_SETTINGS:
         ok, wanted = is_real(value) and 0.0 <= value <= 1.0, "a probability in [0, 1]"
     elif name == "keep_best":
         ok, wanted = isinstance(value, bool), "true or false"
     else:
         return None
-    return None if ok else f"must be {wanted}, got {value!r}"
+    return None if ok else f"must be {wanted}, got {shown(value)}"
 
 
 def default_name(env_id: str, algo: str = "cqi") -> str:
@@ -181,40 +224,77 @@ def default_name(env_id: str, algo: str = "cqi") -> str:
     return env_id if algo == "cqi" else f"{env_id}/{algo}"
 
 
-def presets_in_file(path: str) -> dict[str, Preset]:
-    """Every preset of a TOML file of presets (one written by ``cqi tune --preset-out``), checked."""
+MAX_PRESET_FILE_BYTES = 2**20
+"""A preset file is read only up to 1 MiB (a preset takes a few hundred bytes)."""
+
+
+def preset_file_tables(path: str) -> dict[str, Any]:
+    """The top-level tables of a TOML file of presets (one written by ``cqi tune --preset-out``),
+    unchecked: read only if a regular file of at most :data:`MAX_PRESET_FILE_BYTES` (a named pipe
+    or a device is refused before it is opened, as policy files are), valid UTF-8 TOML that the
+    parser can read (values nested too deep for it are refused, not a RecursionError)."""
     try:
-        with open(path, "rb") as f:
-            tables = tomllib.load(f)
-    except OSError as e:
-        raise ValueError(f"cannot read the preset file {path!r} ({e.strerror or e})") from None
+        text = read_regular(path, MAX_PRESET_FILE_BYTES, "the preset file").decode("utf-8")
+    except UnreadableFile as e:
+        raise ValueError(str(e)) from None
+    except UnicodeDecodeError:
+        raise ValueError(f"the preset file {path} is not UTF-8 text") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ValueError(f"the preset file {path!r} is not valid TOML ({e})") from None
-    return {name: dataclasses.replace(parse_preset(name, table), source=path) for name, table in tables.items()}
+        raise ValueError(f"the preset file {path} is not valid TOML ({e})") from None
+    except RecursionError:
+        raise ValueError(f"the preset file {path} nests values deeper than its parser reads") from None
+    except ValueError as e:  # an integer of more digits than Python converts
+        raise ValueError(f"the preset file {path} is not valid TOML ({str(e)[:120]})") from None
+
+
+def presets_in_file(path: str) -> dict[str, Preset]:
+    """Every preset of a TOML file of presets, checked (see :func:`preset_file_tables`)."""
+    return {name: file_preset(path, name, table) for name, table in preset_file_tables(path).items()}
+
+
+def file_preset(path: str, name: str, table: Any) -> Preset:
+    """One table of the preset file ``path``, checked; the error names the file."""
+    try:
+        preset = parse_preset(name, table)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    return dataclasses.replace(preset, source=path)
 
 
 def find_preset(name: str) -> Preset:
     """The shipped preset ``name``, or one of a file: ``FILE.toml:NAME``, or ``FILE.toml`` when
-    the file holds one preset; a ValueError lists the names there are."""
+    the file holds one preset (only that preset is checked); a ValueError lists the names there
+    are, or says what a name that is neither a shipped preset nor a preset file is."""
     path, dot, rest = name.partition(".toml")
     if dot and (rest == "" or rest.startswith(":")):
-        file_presets = presets_in_file(path + dot)
+        file = path + dot
+        tables = preset_file_tables(file)
         wanted = rest[1:]
         if not wanted:
-            if len(file_presets) != 1:
-                raise ValueError(
-                    f"{path + dot} holds {len(file_presets)} presets ({', '.join(file_presets)}): "
-                    f"name one as {path + dot}:NAME"
-                )
-            return next(iter(file_presets.values()))
-        if wanted not in file_presets:
-            raise ValueError(f"{path + dot} has no preset {wanted!r}; it has {', '.join(sorted(file_presets))}")
-        return file_presets[wanted]
+            if len(tables) != 1:
+                listed = f" ({', '.join(tables)})" if tables else ""
+                raise ValueError(f"{file} holds {len(tables)} presets{listed}: name one as {file}:NAME")
+            wanted = next(iter(tables))
+        if wanted not in tables:
+            raise ValueError(f"{file} has no preset {wanted!r}; it has {', '.join(sorted(tables)) or 'none'}")
+        return file_preset(file, wanted, tables[wanted])
     table = preset_table()
     if name not in table:
         known = ", ".join(sorted(table))
-        raise ValueError(f"no preset {name!r}; the shipped ones are {known} (or '{NONE}', '{DERIVED}')")
+        if os.path.lexists(name):
+            what = "a folder" if os.path.isdir(name) else "a file"
+            raise ValueError(
+                f"{name} is {what}, not a preset name; a preset file is TOML and its name ends in .toml "
+                f"(--preset FILE.toml or FILE.toml:NAME)"
+            )
+        raise ValueError(f"no preset {name!r}; the shipped ones are {known} (or '{NONE}', '{DERIVED}', or FILE.toml)")
     return table[name]
+
+
+class PresetEnvWarning(UserWarning):
+    """A preset made for another environment is used (``cqi train`` prints it as one line)."""
 
 
 def preset_for(env_id: str, algo: str = "cqi", name: str | None = None, *, env_kwargs: dict | None = None) -> Preset:
@@ -228,7 +308,19 @@ def preset_for(env_id: str, algo: str = "cqi", name: str | None = None, *, env_k
     preset = find_preset(name if name is not None else default_name(env_id, algo))
     if preset.algo != algo:
         raise ValueError(f"preset {preset.name!r} is for {preset.algo}, not {algo}: give --algo {preset.algo}")
+    if preset.env != env_id:
+        warnings.warn(PresetEnvWarning(mismatch_words(preset, env_id)), stacklevel=2)
     return preset
+
+
+def mismatch_words(preset: Preset, env_id: str) -> str:
+    """What the warning of a preset made for another environment says."""
+    own = "its own preset: leave --preset out" if default_name(env_id, preset.algo) in preset_table() else ""
+    own = own or f"settings derived from it: --preset {DERIVED}"
+    return (
+        f"preset {preset.name!r} was made for {preset.env}, not {env_id}: its settings were chosen there and may "
+        f"not fit {env_id} ({own})"
+    )
 
 
 def horizon(env: gym.Env, lengths: list[int]) -> int:
@@ -275,8 +367,8 @@ def derived_preset(env_id: str, algo: str = "cqi", *, seed: int = 0, env_kwargs:
     scale = float(np.mean(np.abs(rewards))) or 1.0
     value_scale = scale * looks
     note = f"horizon {h}, mean |reward| {scale:.3g} over {PROBE_STEPS} random steps"
-    steps = max(1_000_000, 1_000 * h)
-    procedure = dict(restarts=4, keep_best=True, select_steps=max(10_000, 20 * h))
+    steps = min(max(1_000_000, 1_000 * h), MAX_STEPS)
+    procedure = dict(restarts=4, keep_best=True, select_steps=min(max(10_000, 20 * h), MAX_EVAL_STEPS))
     schedule = {"epsilon_start": 1.0, "epsilon_end": 0.05, "epsilon_fraction": 0.1}
     if algo == "cqi":
         params: dict[str, Any] = dict(

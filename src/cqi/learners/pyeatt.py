@@ -54,7 +54,7 @@ class PyeattConfig:
         check_int("history_min_size", self.history_min_size, 4, 2**31 - 1)
         check_real("drift_ratio", self.drift_ratio, 0.0, np.inf, low_open=True, high_open=True)
         check_real("significance", self.significance, 0.0, 1.0, low_open=True, high_open=True)
-        check_int("max_candidates_per_feature", self.max_candidates_per_feature, 1, 2**31 - 1)
+        check_int("max_candidates_per_feature", self.max_candidates_per_feature, 1, 2**16)
         check_int("min_side_size", self.min_side_size, 2, 2**31 - 1)
         check_int("max_nodes", self.max_nodes, 1, 2**31 - 1)
         if 2 * self.min_side_size > self.history_min_size:
