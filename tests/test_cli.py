@@ -197,3 +197,48 @@ def test_train_on_robotnav_saves_pictures(tmp_path, capsys):
     again = cqi.evaluate(cqi.load_policy(out / "policy.json"), gym.make("cqi/RobotNavA-v0"), steps=5000, seed=1)
     assert metrics["success_rate"] == again.success_rate and metrics["n_episodes"] == again.n_episodes
     assert metrics["mean_episode_reward"] == again.mean_episode_reward
+
+
+def train_help(capsys) -> tuple[str, dict[str, str], dict[str, str]]:
+    """``cqi train --help``: its description, each flag's help text (whitespace joined) and the
+    group each flag is listed in."""
+    import re
+
+    assert main(["train", "--help"]) == 0
+    text = capsys.readouterr().out
+    description = " ".join(text.split("\n\n")[1].split())
+    helps: dict[str, str] = {}
+    groups: dict[str, str] = {}
+    for block in re.split(r"\n(?=\S)", text):  # a group: its title line, then its flags
+        title = block.splitlines()[0]
+        for entry in re.split(r"\n(?=  --)", block)[1:]:
+            name = entry.split()[0].rstrip(",")
+            helps[name] = " ".join(entry.split())
+            groups[name] = title
+    return description, helps, groups
+
+
+def test_train_help_says_where_each_default_comes_from_and_which_algo_takes_it(capsys):
+    """Not the bare learner's numbers as if they were what cqi train runs: ``--alpha (default:
+    0.3)`` was Pyeatt's while CQI's is 0.01, and ``--steps 500000`` while CartPole's preset trains
+    1M steps with restarts and distillation."""
+    from cqi.learners.presets import preset_table
+
+    description, helps, groups = train_help(capsys)
+    assert "(default: 0.3)" not in helps["--alpha"]
+    assert "(default: the preset's [params]; else cqi 0.01, pyeatt 0.3)" in helps["--alpha"]
+    assert groups["--alpha"].startswith("hyperparameters of every learner (--algo cqi and --algo pyeatt)")
+    assert "(default: the preset's train_steps; else 500000)" in helps["--steps"]
+    assert "(default: the preset's [procedure]; else 1)" in helps["--restarts"]
+    assert "(default: the preset's [procedure]; else false)" in helps["--keep-best"]
+    assert "(default: the preset's [params]; else 1023)" in helps["--max-nodes"]
+    assert "epsilon_fraction x --steps; else 0.2 x --steps" in helps["--epsilon-duration"]
+    assert groups["--history-min-size"] == "hyperparameters of --algo pyeatt only:"
+    assert groups["--visit-decay"] == "hyperparameters of --algo cqi only:"
+    assert groups["--steps"] == "the run (any --algo):"
+    assert "(default: 50000)" in helps["--eval-steps"]  # no preset sets it: its own default
+    cartpole = preset_table()["CartPole-v1"]
+    procedure = ", ".join(f"{k} {str(v).lower() if isinstance(v, bool) else v}" for k, v in cartpole.procedure.items())
+    assert f"--env CartPole-v1 trains {cartpole.train_steps} steps" in description
+    assert procedure in description and "restarts 4" in description
+    assert "a flag left out takes the preset's value" in description

@@ -12,6 +12,7 @@ import dataclasses
 import inspect
 import itertools
 import textwrap
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from functools import cache
 from typing import Any
@@ -75,21 +76,30 @@ def flag(name: str) -> str:
 
 
 def add_arguments(
-    parser: argparse.ArgumentParser,
+    parser: Any,
     cls: type,
     *,
     defaults: bool = True,
-    skip: set[str] = frozenset(),
+    skip: Collection[str] = frozenset(),
+    only: Collection[str] | None = None,
+    default_words: Mapping[str, str] | None = None,
+    docs: Mapping[str, str] | None = None,
 ) -> None:
-    """One ``--flag`` per scalar field of ``cls``; with ``defaults=False`` unset flags are None."""
-    docs = field_docs(cls)
+    """One ``--flag`` per scalar field of ``cls`` (those in ``only``, when given, less ``skip``);
+    with ``defaults=False`` unset flags are None. The help is the field's docstring (or
+    ``docs[name]``) and ``(default: ...)``: the field's default, or ``default_words[name]`` when
+    the value comes from elsewhere (a preset)."""
+    docs = {**field_docs(cls), **(docs or {})}
     for f in cli_fields(cls):
-        if f.name in skip:
+        if f.name in skip or (only is not None and f.name not in only):
             continue
         kind = SCALARS[type_name(f)]
         default = f.default if defaults else None
-        shown = f" (default: {f.default})" if f.default not in (dataclasses.MISSING, None) else ""
-        help_text = docs.get(f.name, "") + shown
+        if default_words and f.name in default_words:
+            shown = f" (default: {default_words[f.name]})"
+        else:
+            shown = f" (default: {f.default})" if f.default not in (dataclasses.MISSING, None) else ""
+        help_text = (docs.get(f.name, "") + shown).replace("%", "%%")
         if kind is bool:
             parser.add_argument(flag(f.name), action=argparse.BooleanOptionalAction, default=default, help=help_text)
         else:

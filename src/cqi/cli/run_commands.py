@@ -27,7 +27,8 @@ from cqi.cli.common import (
     setting,
     with_flags,
 )
-from cqi.cli.config import TrainConfig, add_arguments, cli_fields, flag
+from cqi.cli.config import TrainConfig, cli_fields, flag
+from cqi.cli.train_flags import add_train_arguments, description
 from cqi.core.seeding import resolve_seed
 from cqi.envs.making import EnvChoice, choose_env
 from cqi.envs.reference import ShortestPath, TowardGoal
@@ -241,17 +242,8 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_commands(sub: Any) -> None:
     """Register ``train``, ``eval`` and ``render`` on the ``cqi`` command's subparsers."""
-    train = sub.add_parser(
-        "train",
-        help="train a learner, evaluate it, save the policy",
-        description="Train a learner, evaluate it, save policy.json and metrics.json.",
-    )
-    add_arguments(train, TrainConfig, defaults=False)  # (unset flags: the preset's value, else the default)
-    hyper = train.add_argument_group("learner hyperparameters (defaults: the learner's)")
-    seen: set[str] = set(f.name for f in cli_fields(TrainConfig))
-    for cls in LEARNERS.values():
-        add_arguments(hyper, cls.config_class, defaults=False, skip=seen)
-        seen |= {f.name for f in cli_fields(cls.config_class)}
+    train = sub.add_parser("train", help="train a learner, evaluate it, save the policy", description=description())
+    add_train_arguments(train)
     train.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
