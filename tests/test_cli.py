@@ -242,3 +242,28 @@ def test_train_help_says_where_each_default_comes_from_and_which_algo_takes_it(c
     assert f"--env CartPole-v1 trains {cartpole.train_steps} steps" in description
     assert procedure in description and "restarts 4" in description
     assert "a flag left out takes the preset's value" in description
+
+
+def test_the_pictured_episode_says_where_the_picture_stops(tmp_path, capsys):
+    """CartPole's pictured episode stops at 200 steps of its 500: "reward 200, 200 steps" read as
+    a failure, so the line says the picture stopped there and where the episode would end."""
+    from cqi.cli.run_commands import save_pictures
+    from cqi.envs.making import EnvChoice
+    from cqi.plots.episodes import record_episode
+
+    balance = cqi.TreePolicy([3, -1, -1], [0.0, 0, 0], [1, -1, -1], [2, -1, -1], [[0, 0], [1, 0], [0, 1]])
+    frames, _, _ = record_episode(balance, "CartPole-v1", seed=0, max_steps=500)
+    assert 200 < len(frames) - 1 < 500  # the episode runs past the picture's 200 steps, and ends
+    save_pictures(balance, EnvChoice("CartPole-v1"), tmp_path, 0)
+    assert capsys.readouterr().out == (
+        "pictured episode (seed 0, no exploration): reward 200, its first 200 steps (the picture stops at 200; "
+        "the episode limit is 500 steps)\n"
+    )
+    save_pictures(balance, EnvChoice("CartPole-v1"), tmp_path, 0, max_episode_steps=100)  # (--max-episode-steps)
+    assert capsys.readouterr().out == "pictured episode (seed 0, no exploration): reward 100, 100 steps\n"
+    cqi.save_policy(balance, tmp_path / "balance.json")
+    gif = str(tmp_path / "e.gif")
+    assert main(["render", str(tmp_path / "balance.json"), "--env", "CartPole-v1", "--seed", "0", "--out", gif]) == 0
+    assert capsys.readouterr().out == (
+        f"wrote {gif}: its first 200 steps (--max-steps 200; the episode limit is 500 steps), reward 200\n"
+    )

@@ -35,14 +35,16 @@ class OneLineParser(argparse.ArgumentParser):
 LEARNERS: dict[str, type[TreeLearner]] = learner_classes()
 
 
-def at_least(low: int) -> Any:
-    """An argparse ``type`` for whole numbers >= ``low``."""
+def at_least(low: int, high: int | None = None) -> Any:
+    """An argparse ``type`` for whole numbers >= ``low`` (and <= ``high`` when given)."""
 
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+        if high is not None and not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be a whole number in [{low}, {high}], got {value}")
         if value < low:
             raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
         return value

@@ -37,7 +37,7 @@ from cqi.experiments.procedure import Outcome, Procedure, run_procedure
 from cqi.files import save_figure, write_text
 from cqi.learners.presets import Preset, PresetEnvWarning, mismatch_words, preset_for
 from cqi.plots.curves import plot_learning_curve
-from cqi.plots.episodes import record_episode, save_frames
+from cqi.plots.episodes import PicturedEpisode, play_episode, save_frames
 from cqi.policy.io import load_policy, save_policy
 from cqi.training.callbacks import EpisodeLog
 from cqi.training.evaluation import evaluate
@@ -135,7 +135,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if run.log_episodes:
         written += save_learning_curve(log, out, f"{run.algo} on {run.env}")
     if run.pictures:
-        written += save_pictures(policy, choice, out, run.seed)
+        written += save_pictures(policy, choice, out, run.seed, run.max_episode_steps)
     print("wrote " + ", ".join(str(p) for p in written))
     return 0
 
@@ -165,17 +165,48 @@ def save_learning_curve(log: EpisodeLog, out: Path, title: str) -> list[Path]:
     return [csv, save_figure(figure, out / "learning_curve.png", dpi=110)]
 
 
-def save_pictures(policy: Any, choice: EnvChoice, out: Path, seed: int) -> list[Path]:
-    """episode.png and episode.gif of a greedy episode, if the environment can draw itself."""
+PICTURE_STEPS = 200
+"""Steps of the episode cqi train pictures (a GIF of a few hundred frames; a looping policy still ends)."""
+MAX_RENDER_STEPS = 2_000
+"""cqi render --max-steps at most: every frame is kept until the file is written (CartPole's 0.7 MB each)."""
+
+
+def episode_limit(choice: EnvChoice, max_episode_steps: int = 0) -> int | None:
+    """The steps after which the environment ends an episode: the one given, the recorded one,
+    else the registered one; None when it has none."""
+    if max_episode_steps or choice.max_episode_steps:
+        return max_episode_steps or choice.max_episode_steps
     try:
-        frames, reward, success = record_episode(policy, choice.id, seed=seed, **choice.kwargs)
+        return gym.spec(choice.id).max_episode_steps or None
+    except gym.error.Error:
+        return None
+
+
+def cut_words(episode: PicturedEpisode, stop: str, limit: int | None) -> str:
+    """How many steps a picture shows, and, when it stopped before the episode ended, that it
+    did and where the episode itself would end (so that "200 steps" on CartPole does not read
+    as a failure at its limit)."""
+    if episode.ended:
+        return f"{episode.steps} steps"
+    until = f"the episode limit is {limit} steps" if limit else "the environment has no episode limit"
+    return f"its first {episode.steps} steps ({stop}; {until})"
+
+
+def save_pictures(policy: Any, choice: EnvChoice, out: Path, seed: int, max_episode_steps: int = 0) -> list[Path]:
+    """episode.png and episode.gif of a greedy episode, if the environment can draw itself."""
+    kwargs = dict(choice.kwargs)
+    limit = episode_limit(choice, max_episode_steps)
+    if max_episode_steps or choice.max_episode_steps:
+        kwargs["max_episode_steps"] = limit
+    try:
+        episode = play_episode(policy, choice.id, seed=seed, max_steps=PICTURE_STEPS, **kwargs)
     except (gym.error.Error, ImportError, ValueError, TypeError) as e:
         print(f"no pictures: {e}")
         return []
-    result = {True: ", reached the goal", False: ", did not reach the goal", None: ""}[success]
-    steps = len(frames) - 1
-    print(f"pictured episode (seed {seed}, no exploration): reward {reward:.0f}, {steps} steps{result}")
-    return [save_frames(frames, out / "episode.png"), save_frames(frames, out / "episode.gif")]
+    result = {True: ", reached the goal", False: ", did not reach the goal", None: ""}[episode.success]
+    shown = cut_words(episode, f"the picture stops at {PICTURE_STEPS}", limit)
+    print(f"pictured episode (seed {seed}, no exploration): reward {episode.reward:.0f}, {shown}{result}")
+    return [save_frames(episode.frames, out / "episode.png"), save_frames(episode.frames, out / "episode.gif")]
 
 
 def load_any_policy(args: argparse.Namespace) -> tuple[Any, EnvChoice]:
@@ -200,14 +231,15 @@ def cmd_render(args: argparse.Namespace) -> int:
     if choice.max_episode_steps:
         kwargs["max_episode_steps"] = choice.max_episode_steps
     try:
-        frames, reward, success = record_episode(
+        episode = play_episode(
             policy, choice.id, seed=args.seed, epsilon=args.epsilon, max_steps=args.max_steps, **kwargs
         )
     except gym.error.Error as e:
         raise UsageError(f"{choice.id} cannot draw episodes ({e})") from None
-    path = save_frames(frames, out)
-    outcome = {True: ", success", False: ", no success", None: ""}[success]
-    print(f"wrote {path}: {len(frames) - 1} steps, reward {reward:.0f}{outcome}")
+    path = save_frames(episode.frames, out)
+    outcome = {True: ", success", False: ", no success", None: ""}[episode.success]
+    shown = cut_words(episode, f"--max-steps {args.max_steps}", episode_limit(choice))
+    print(f"wrote {path}: {shown}, reward {episode.reward:.0f}{outcome}")
     return 0
 
 
@@ -281,7 +313,11 @@ def add_commands(sub: Any) -> None:
     add_policy_arguments(render)
     render.add_argument("--epsilon", type=probability, default=0.0, help="exploration rate (default: 0)")
     render.add_argument(
-        "--max-steps", type=at_least(1), default=200, help="end the episode after this many steps (default: 200)"
+        "--max-steps",
+        type=at_least(1, MAX_RENDER_STEPS),
+        default=PICTURE_STEPS,
+        help=f"end the picture after this many steps, at most {MAX_RENDER_STEPS} (every frame is kept in memory; "
+        f"default: {PICTURE_STEPS})",
     )
     render.add_argument("--out", default="episode.gif", help="output file, .gif or .png (default: episode.gif)")
     render.set_defaults(run=cmd_render)

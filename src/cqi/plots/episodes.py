@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -14,11 +15,27 @@ from cqi.files import atomic_output
 from cqi.training.evaluation import policy_actor
 
 
-def record_episode(
+@dataclass
+class PicturedEpisode:
+    """One recorded episode: its frames (the reset's, then one per step), reward, success (None
+    when the environment does not say) and whether it ``ended`` (terminated or truncated by the
+    environment) rather than being stopped at the recording's ``max_steps``."""
+
+    frames: list[np.ndarray]
+    reward: float
+    success: bool | None
+    ended: bool
+
+    @property
+    def steps(self) -> int:
+        return len(self.frames) - 1
+
+
+def play_episode(
     policy: Any, env_id: str, *, seed: int = 0, epsilon: float = 0.0, max_steps: int = 200, **env_kwargs: Any
-) -> tuple[list[np.ndarray], float, bool | None]:
-    """Frames of one episode (``render_mode="rgb_array"``), its reward and whether it succeeded
-    (None when the environment does not say: no ``info["is_success"]``).
+) -> PicturedEpisode:
+    """Frames of one episode (``render_mode="rgb_array"``), its reward, success and whether it
+    ended within ``max_steps``.
 
     The episode is the first one ``cqi.evaluate(policy, env, seed=seed, epsilon=epsilon)``
     plays: the same reset seed and exploration draws (:mod:`cqi.core.seeding`). Stops after
@@ -32,16 +49,26 @@ def record_episode(
     act = policy_actor(policy, int(env.action_space.n))
     obs, _ = env.reset(seed=env_seed(seed, EVAL_ENV))
     frames = [env.render()]
-    total, success = 0.0, None
+    total, success, ended = 0.0, None, False
     for _ in range(max_steps):
         obs, reward, terminated, truncated, info = env.step(act(obs, epsilon, rng.random()))
         total += float(reward)
         frames.append(env.render())
         if terminated or truncated:
             success = None if info.get("is_success") is None else bool(info["is_success"])
+            ended = True
             break
     env.close()
-    return frames, total, success
+    return PicturedEpisode(frames, total, success, ended)
+
+
+def record_episode(
+    policy: Any, env_id: str, *, seed: int = 0, epsilon: float = 0.0, max_steps: int = 200, **env_kwargs: Any
+) -> tuple[list[np.ndarray], float, bool | None]:
+    """:func:`play_episode`'s frames, reward and success (whether it succeeded: None when the
+    environment does not say, no ``info["is_success"]``)."""
+    episode = play_episode(policy, env_id, seed=seed, epsilon=epsilon, max_steps=max_steps, **env_kwargs)
+    return episode.frames, episode.reward, episode.success
 
 
 def save_frames(frames: list[np.ndarray], path: str | os.PathLike[str], fps: int = 8) -> Path:
