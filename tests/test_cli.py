@@ -249,17 +249,20 @@ def test_the_pictured_episode_says_where_the_picture_stops(tmp_path, capsys):
     a failure, so the line says the picture stopped there and where the episode would end."""
     from cqi.cli.run_commands import save_pictures
     from cqi.envs.making import EnvChoice
+    from cqi.files import FileSet
     from cqi.plots.episodes import record_episode
 
     balance = cqi.TreePolicy([3, -1, -1], [0.0, 0, 0], [1, -1, -1], [2, -1, -1], [[0, 0], [1, 0], [0, 1]])
     frames, _, _ = record_episode(balance, "CartPole-v1", seed=0, max_steps=500)
     assert 200 < len(frames) - 1 < 500  # the episode runs past the picture's 200 steps, and ends
-    save_pictures(balance, EnvChoice("CartPole-v1"), tmp_path, 0)
+    with FileSet(tmp_path) as files:
+        save_pictures(balance, EnvChoice("CartPole-v1"), files, 0)
     assert capsys.readouterr().out == (
         "pictured episode (seed 0, no exploration): reward 200, its first 200 steps (the picture stops at 200; "
         "the episode limit is 500 steps)\n"
     )
-    save_pictures(balance, EnvChoice("CartPole-v1"), tmp_path, 0, max_episode_steps=100)  # (--max-episode-steps)
+    with FileSet(tmp_path) as files:
+        save_pictures(balance, EnvChoice("CartPole-v1"), files, 0, max_episode_steps=100)  # (--max-episode-steps)
     assert capsys.readouterr().out == "pictured episode (seed 0, no exploration): reward 100, 100 steps\n"
     cqi.save_policy(balance, tmp_path / "balance.json")
     gif = str(tmp_path / "e.gif")

@@ -259,3 +259,134 @@ def test_stopping_a_run_ends_its_running_trials_at_once():
     finally:
         stream.close()
         backend.close()
+
+
+# -- a run folder is one unit --------------------------------------------------------------------
+RUN = ["train", "--env", "cqi/RobotNavA-v0", "--steps", "3000", "--eval-steps", "500"]
+FILE_CALLS = ("open", "replace", "rename", "unlink", "remove", "rmdir", "mkdir", "fsync", "chmod", "close")
+
+
+def folder_state(folder: Path) -> dict[str, bytes]:
+    """Every entry of a run folder, hidden ones and folders too, with its bytes (metrics.json
+    without its timings, which differ from run to run)."""
+    import json
+
+    state = {}
+    for entry in sorted(folder.iterdir()):
+        if entry.is_dir():
+            state[entry.name + "/"] = b""
+            continue
+        data = entry.read_bytes()
+        if entry.name == "metrics.json":
+            metrics = {k: v for k, v in json.loads(data).items() if not k.endswith("seconds")}
+            data = json.dumps(metrics, sort_keys=True).encode()
+        state[entry.name] = data
+    return state
+
+
+@pytest.mark.parametrize(("old_pictures", "new_pictures"), [(True, False), (False, True)])
+def test_ctrl_c_at_every_point_of_writing_a_run_leaves_the_old_run_or_the_new_one(
+    tmp_path, monkeypatch, capsys, old_pictures, new_pictures
+):
+    """A SIGINT right after each file-system call ``cqi train`` makes while it writes its folder
+    (every open, fsync, rename, unlink... once training and evaluation are done) leaves the
+    folder exactly as the earlier run left it, or exactly as the new run writes it: never a new
+    policy.json beside an old metrics.json or old pictures (seen 20 of 20 times, aimed right
+    after policy.json was replaced)."""
+    import shutil
+
+    import cqi.cli.run_commands
+    from cqi.cli.main import main
+
+    def pictures(on: bool) -> list[str]:
+        return [] if on else ["--no-pictures"]
+
+    run = tmp_path / "run"
+    old_args = [*RUN, "--seed", "1", *pictures(old_pictures), "--out", str(run)]
+    new_args = [*RUN, "--seed", "2", *pictures(new_pictures), "--out", str(run)]
+    assert main(new_args) == 0
+    new = folder_state(run)
+    shutil.rmtree(run)
+    assert main(old_args) == 0
+    old = folder_state(run)
+    shutil.copytree(run, tmp_path / "old")
+    assert old.keys() != new.keys() and old["policy.json"] != new["policy.json"]
+
+    armed, calls, aim = [False], [0], [0]
+    evaluate = cqi.cli.run_commands.evaluate
+
+    def evaluate_then_arm(*args, **kwargs):
+        result = evaluate(*args, **kwargs)
+        armed[0] = True  # training and evaluation done: the writing begins
+        return result
+
+    def counted(real):
+        def call(*args, **kwargs):
+            value = real(*args, **kwargs)
+            if armed[0] and threading.current_thread() is threading.main_thread():
+                calls[0] += 1
+                if calls[0] == aim[0]:
+                    os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C, right after this call returned
+            return value
+
+        return call
+
+    monkeypatch.setattr(cqi.cli.run_commands, "evaluate", evaluate_then_arm)
+    for name in FILE_CALLS:
+        monkeypatch.setattr(os, name, counted(getattr(os, name)))
+    outcomes, mixed = [], []
+    for point in range(1, 300):
+        shutil.rmtree(run)
+        shutil.copytree(tmp_path / "old", run)
+        armed[0], calls[0], aim[0] = False, 0, point
+        code = main(new_args)
+        capsys.readouterr()
+        state = folder_state(run)
+        if state not in (old, new):
+            newer = sorted(k for k in state if k in new and state[k] == new[k] and old.get(k) != new[k])
+            mixed.append(f"after call {point}: {sorted(state)}, of which new: {newer}")
+        outcomes.append((code, "old" if state == old else "new" if state == new else "mixed"))
+        if calls[0] < point:  # no call left to interrupt after: the whole run went through
+            break
+    assert not mixed, f"{len(mixed)} of {len(outcomes)} interrupt points mix the two runs: " + "; ".join(mixed[:4])
+    assert outcomes[-1] == (0, "new") and len(outcomes) > 10
+    interrupted = outcomes[:-1]
+    assert all(code == 130 for code, _ in interrupted)
+    assert ("old" in {s for _, s in interrupted}) and ("new" in {s for _, s in interrupted})
+
+
+def test_ctrl_c_at_every_point_of_an_atomic_write_leaves_the_old_file_and_no_temporary_one(tmp_path, monkeypatch):
+    """``cqi.files.write_text`` (every policy, metrics and report the package writes): a SIGINT
+    right after each of its file-system calls leaves the earlier file or the new one, and
+    nothing else (a Ctrl-C right after the temporary file was made once left it behind)."""
+    from cqi.files import write_text
+
+    target = tmp_path / "policy.json"
+    calls, aim = [0], [0]
+
+    def counted(real):
+        def call(*args, **kwargs):
+            value = real(*args, **kwargs)
+            calls[0] += 1
+            if calls[0] == aim[0]:
+                os.kill(os.getpid(), signal.SIGINT)
+            return value
+
+        return call
+
+    for name in FILE_CALLS:
+        monkeypatch.setattr(os, name, counted(getattr(os, name)))
+    results = []
+    for point in range(1, 50):
+        target.write_text("old")
+        calls[0], aim[0] = 0, point
+        try:
+            write_text(target, "new")
+            results.append("done")
+        except KeyboardInterrupt:
+            results.append("interrupted")
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["policy.json"], f"after call {point}"
+        assert target.read_text() in ("old", "new")
+        if calls[0] < point:
+            break
+    assert results[-1] == "done" and results.count("interrupted") >= 4

@@ -4,7 +4,8 @@ Everything the package writes (policies, metrics, checkpoints, reports, figures,
 through :func:`atomic_output`: the bytes go to a temporary file in the target's own folder, which
 replaces the target (``os.replace``, atomic on POSIX and Windows) only once it is complete and
 flushed to disk. An interruption at any moment (Ctrl-C, a crash, a full disk) leaves the earlier
-file as it was and no temporary file behind.
+file as it was and no temporary file behind. Files that belong together (a training run's folder)
+are replaced together by a :class:`FileSet`: written beside their targets, swapped in whole.
 
 :func:`read_regular` reads a small text file a user names (a preset file) as policies are read
 (:mod:`cqi.policy.io`): only a regular file, checked before it is opened and again on the open
@@ -15,9 +16,10 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import stat
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -29,23 +31,33 @@ os.umask(_UMASK)
 def atomic_output(path: str | os.PathLike[str], mode: str = "wb", **open_kwargs: Any) -> Iterator[IO[Any]]:
     """A file object to write ``path``'s new content into; ``path`` is replaced when the block
     ends without an exception, and left as it was otherwise."""
+    from cqi.interrupts import sigint_blocked
+
     target = Path(path)
     if target.is_dir():
         raise IsADirectoryError(f"{target} is a folder; give a file name")
     folder = target.parent
     if not folder.is_dir():
         raise FileNotFoundError(f"the folder {folder} does not exist; create it first")
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{target.name}.", suffix=".tmp")
+    tmp: str | None = None
+    handle: IO[Any] | None = None
     try:
-        with os.fdopen(fd, mode, **open_kwargs) as handle:
+        with sigint_blocked():  # a Ctrl-C between making the temporary file and knowing its name would leave it
+            fd, tmp = tempfile.mkstemp(dir=folder, prefix=f".{target.name}.", suffix=".tmp")
+            handle = os.fdopen(fd, mode, **open_kwargs)
+        with handle:
             yield handle
             handle.flush()
             os.fsync(handle.fileno())
         os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes the file private; give it the usual mode
         os.replace(tmp, target)
     except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
+        if handle is not None:
+            with contextlib.suppress(OSError):
+                handle.close()
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
         raise
 
 
@@ -123,3 +135,118 @@ def read_regular(path: str | os.PathLike[str], max_bytes: int, what: str = "") -
     if len(data) > max_bytes:
         raise UnreadableFile(too_big)
     return data
+
+
+STAGING_PREFIX = ".cqi-staging-"
+
+
+class FileSet:
+    """Files that make one unit in a folder (a training run: its policy, metrics, episodes and
+    pictures), replaced together so that the folder never holds parts of two units.
+
+    Write every file of the new unit to :meth:`path` (a staging folder inside ``folder``: the
+    same filesystem), then :meth:`commit` moves each over its target and removes the files of
+    ``names`` (every file a unit may hold: any list the caller gives) that this unit did not
+    write, with Ctrl-C held back until all of it is done (:func:`cqi.interrupts.sigint_blocked`).
+    Until the commit the folder is untouched; if the block ends in an exception (Ctrl-C
+    included), the staging folder is removed and the folder keeps its earlier unit whole. Other
+    files in the folder (a user's own) are never touched. A staging folder left by a killed
+    process (``kill -9``) is removed by the next FileSet in that folder.
+
+    Use as ``with FileSet(out, names) as files: save(files.path("policy.json")); ...``; the
+    commit happens when the block ends without an exception.
+    """
+
+    def __init__(self, folder: str | os.PathLike[str], names: Iterable[str] = ()) -> None:
+        self.folder = Path(folder)
+        self.names = list(dict.fromkeys(names))
+        self.staged: list[str] = []
+        self.staging: Path | None = None
+
+    def __enter__(self) -> FileSet:
+        from cqi.interrupts import sigint_blocked
+
+        remove_dead_staging(self.folder)
+        try:
+            with sigint_blocked():  # (a Ctrl-C between making the folder and knowing it would leave it behind)
+                self.staging = Path(tempfile.mkdtemp(dir=self.folder, prefix=f"{STAGING_PREFIX}{os.getpid()}-"))
+        except BaseException:  # the held Ctrl-C, given once the folder is known
+            self.discard()
+            raise
+        return self
+
+    def path(self, name: str) -> Path:
+        """Where to write the file ``name`` of the new unit (a plain file name)."""
+        if self.staging is None:
+            raise RuntimeError("FileSet.path() is for inside its with block")
+        if Path(name).name != name or name in ("", ".", ".."):
+            raise ValueError(f"a FileSet holds plain file names, got {name!r}")
+        if name not in self.staged:
+            self.staged.append(name)
+        return self.staging / name
+
+    def commit(self) -> list[Path]:
+        """Swap the new unit in (see the class docstring); returns its files' final paths."""
+        from cqi.interrupts import sigint_blocked
+
+        assert self.staging is not None
+        written = [n for n in self.staged if (self.staging / n).exists()]
+        with sigint_blocked():
+            try:
+                for name in written:
+                    os.replace(self.staging / name, self.folder / name)
+                for name in self.names:
+                    if name not in written:
+                        with contextlib.suppress(FileNotFoundError):
+                            os.unlink(self.folder / name)
+                sync_folder(self.folder)
+            finally:
+                self.discard()
+        return [self.folder / name for name in written]
+
+    def discard(self) -> None:
+        """Remove the staging folder and whatever is still in it (Ctrl-C held back meanwhile)."""
+        from cqi.interrupts import sigint_blocked
+
+        if self.staging is not None:
+            with sigint_blocked():
+                shutil.rmtree(self.staging, ignore_errors=True)
+                self.staging = None
+
+    def __exit__(self, kind: type[BaseException] | None, *exc: object) -> None:
+        if kind is None:
+            self.commit()
+        else:
+            self.discard()
+
+
+def sync_folder(folder: Path) -> None:
+    """Flush a folder's entries (the renames in it) to disk, where the OS allows it."""
+    with contextlib.suppress(OSError, AttributeError):
+        fd = os.open(folder, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0))
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def remove_dead_staging(folder: Path) -> None:
+    """Remove staging folders of FileSets whose process no longer runs (killed mid-write)."""
+    for entry in folder.glob(f"{STAGING_PREFIX}*"):
+        pid = entry.name[len(STAGING_PREFIX) :].partition("-")[0]
+        if pid.isdigit() and int(pid) != os.getpid() and not process_alive(int(pid)):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (True when the OS cannot tell, or on Windows, where
+    ``os.kill(pid, 0)`` would end it)."""
+    if os.name == "nt":
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True  # (someone else's, or the OS cannot say: keep it)
+    return True

@@ -8,7 +8,6 @@ import json
 import sys
 import time
 import warnings
-from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -34,7 +33,7 @@ from cqi.envs.making import EnvChoice, choose_env
 from cqi.envs.reference import ShortestPath, TowardGoal
 from cqi.envs.robotnav import RobotNavEnv
 from cqi.experiments.procedure import Outcome, Procedure, run_procedure
-from cqi.files import save_figure, write_text
+from cqi.files import FileSet, save_figure, write_text
 from cqi.learners.presets import Preset, PresetEnvWarning, mismatch_words, preset_for
 from cqi.plots.curves import plot_learning_curve
 from cqi.plots.episodes import PicturedEpisode, play_episode, save_frames
@@ -103,7 +102,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         progress_bar=args.progress,
     )
     finished = time.perf_counter()
-    save_policy(policy, out / "policy.json")
     metrics = {
         **{k: finite_or_none(v) for k, v in result.to_dict().items() if k not in ("steps", "epsilon", "seed")},
         "train_steps": run.steps,
@@ -115,7 +113,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "eval_seconds": finished - trained,
         "config": {
             "run": dataclasses.asdict(run),
-            "preset": {"name": preset.name, "source": preset.source, "note": preset.note},
+            "preset": {"name": preset.name, "source": preset.source, "env": preset.env, "note": preset.note},
             "learner": agent.get_params(),
             "env": agent.env_record,
             "cqi_version": __version__,
@@ -123,21 +121,26 @@ def cmd_train(args: argparse.Namespace) -> int:
     }
     if not run.procedure.plain:
         metrics["procedure"] = outcome.record()
-    write_text(out / "metrics.json", json.dumps(metrics, indent=1) + "\n")
-    print(policy.to_text(), end="")
-    seeded = f", seed {run.seed} (drawn; --seed {run.seed} repeats this run)" if drawn else ""
-    chosen = chosen_words(run, outcome)
-    print(
-        f"{run.algo} on {run.env}: {policy.n_nodes} nodes after {run.steps} steps{chosen} "
-        f"({trained - started:.1f} s{seeded}); evaluation at epsilon {run.eval_epsilon}: {describe(result)}"
-    )
-    written = [out / "policy.json", out / "metrics.json"]
-    if run.log_episodes:
-        written += save_learning_curve(log, out, f"{run.algo} on {run.env}")
-    if run.pictures:
-        written += save_pictures(policy, choice, out, run.seed, run.max_episode_steps)
-    print("wrote " + ", ".join(str(p) for p in written))
+    with FileSet(out, RUN_FILES) as files:  # the run's files replace the earlier run's together
+        save_policy(policy, files.path("policy.json"))
+        write_text(files.path("metrics.json"), json.dumps(metrics, indent=1) + "\n")
+        print(policy.to_text(), end="")
+        seeded = f", seed {run.seed} (drawn; --seed {run.seed} repeats this run)" if drawn else ""
+        chosen = chosen_words(run, outcome)
+        print(
+            f"{run.algo} on {run.env}: {policy.n_nodes} nodes after {run.steps} steps{chosen} "
+            f"({trained - started:.1f} s{seeded}); evaluation at epsilon {run.eval_epsilon}: {describe(result)}"
+        )
+        if run.log_episodes:
+            save_learning_curve(log, files, f"{run.algo} on {run.env}")
+        if run.pictures:
+            save_pictures(policy, choice, files, run.seed, run.max_episode_steps)
+    print("wrote " + ", ".join(str(out / name) for name in files.staged))
     return 0
+
+
+RUN_FILES = ("policy.json", "metrics.json", "episodes.csv", "learning_curve.png", "episode.png", "episode.gif")
+"""Every file a run folder may hold: a new run replaces them all (those it does not write are removed)."""
 
 
 def chosen_words(run: TrainConfig, outcome: Outcome) -> str:
@@ -152,17 +155,17 @@ def chosen_words(run: TrainConfig, outcome: Outcome) -> str:
     return where + ")"
 
 
-def save_learning_curve(log: EpisodeLog, out: Path, title: str) -> list[Path]:
+def save_learning_curve(log: EpisodeLog, files: FileSet, title: str) -> None:
     """episodes.csv (one row per training episode) and learning_curve.png."""
     rows = ["end_step,return,length,nodes"] + [
         f"{step},{ret!r},{length},{nodes}"
         for step, ret, length, nodes in zip(log.end_steps, log.rewards, log.lengths, log.nodes, strict=True)
     ]
-    csv = write_text(out / "episodes.csv", "\n".join(rows) + "\n")
+    write_text(files.path("episodes.csv"), "\n".join(rows) + "\n")
     figure = plot_learning_curve(
         log.end_steps, log.rewards, log.nodes, log.split_steps, title=f"Learning curve: {title}"
     )
-    return [csv, save_figure(figure, out / "learning_curve.png", dpi=110)]
+    save_figure(figure, files.path("learning_curve.png"), dpi=110)
 
 
 PICTURE_STEPS = 200
@@ -192,7 +195,7 @@ def cut_words(episode: PicturedEpisode, stop: str, limit: int | None) -> str:
     return f"its first {episode.steps} steps ({stop}; {until})"
 
 
-def save_pictures(policy: Any, choice: EnvChoice, out: Path, seed: int, max_episode_steps: int = 0) -> list[Path]:
+def save_pictures(policy: Any, choice: EnvChoice, files: FileSet, seed: int, max_episode_steps: int = 0) -> None:
     """episode.png and episode.gif of a greedy episode, if the environment can draw itself."""
     kwargs = dict(choice.kwargs)
     limit = episode_limit(choice, max_episode_steps)
@@ -202,11 +205,12 @@ def save_pictures(policy: Any, choice: EnvChoice, out: Path, seed: int, max_epis
         episode = play_episode(policy, choice.id, seed=seed, max_steps=PICTURE_STEPS, **kwargs)
     except (gym.error.Error, ImportError, ValueError, TypeError) as e:
         print(f"no pictures: {e}")
-        return []
+        return
     result = {True: ", reached the goal", False: ", did not reach the goal", None: ""}[episode.success]
     shown = cut_words(episode, f"the picture stops at {PICTURE_STEPS}", limit)
     print(f"pictured episode (seed {seed}, no exploration): reward {episode.reward:.0f}, {shown}{result}")
-    return [save_frames(episode.frames, out / "episode.png"), save_frames(episode.frames, out / "episode.gif")]
+    save_frames(episode.frames, files.path("episode.png"))
+    save_frames(episode.frames, files.path("episode.gif"))
 
 
 def load_any_policy(args: argparse.Namespace) -> tuple[Any, EnvChoice]:

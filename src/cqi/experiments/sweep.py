@@ -30,6 +30,9 @@ from tqdm.auto import tqdm
 
 from cqi.experiments.config import Experiment, Trial
 from cqi.experiments.store import ResultsStore, StoreError, check_store_path
+from cqi.interrupts import sigint_blocked, sigint_ignored
+
+__all__ = ["sigint_blocked", "sigint_ignored"]  # (kept here too: where the pools use them)
 
 
 def run_trial_safely(spec: dict[str, Any]) -> dict[str, Any]:
@@ -62,49 +65,6 @@ def check_workers(workers: int | None) -> None:
     """``workers`` is None (one per core) or a whole number >= 1."""
     if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
         raise ValueError(f"--workers must be a whole number >= 1, got {workers!r}")
-
-
-@contextlib.contextmanager
-def sigint_blocked() -> Iterator[None]:
-    """Start processes inside this block: they begin with SIGINT blocked (a child inherits its
-    parent thread's signal mask) until :func:`worker_setup` ignores it, and a Ctrl-C here is
-    held back until the block ends, then given to the handler it was held from (Python's own
-    raises ``KeyboardInterrupt``). Held back because
-    Python runs its handler in the main thread whatever the mask (another thread takes the
-    signal): raised halfway through a start, it would close the pipe a child is reading its
-    start-up data from, and that child would print a traceback. An ignored SIGINT stays ignored.
-    A no-op without POSIX masks; outside the main thread only the mask applies."""
-    if not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
-    caught: list[int] = []
-    previous = signal.getsignal(signal.SIGINT)
-    hold = threading.current_thread() is threading.main_thread() and callable(previous)  # else ignored/default
-    if hold:
-        signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-        if hold:
-            signal.signal(signal.SIGINT, previous)
-    if caught:
-        previous(signal.SIGINT, None)  # the handler it was held from (Python's: KeyboardInterrupt)
-
-
-@contextlib.contextmanager
-def sigint_ignored() -> Iterator[None]:
-    """This process ignores SIGINT inside the block (a second Ctrl-C while cleaning up after the
-    first one); a no-op outside the main thread."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, handler)
 
 
 def stop_pool(pool: cf.ProcessPoolExecutor) -> None:
