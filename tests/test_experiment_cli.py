@@ -251,3 +251,85 @@ def test_results_bad_arguments(work, capsys, argv, expected):
 )
 def test_flags_argparse_refuses(work, capsys, argv, expected):
     fails(capsys, work, argv, expected)
+
+
+# -- the store failing: one line naming --db and the fix, what it held left as it was --------------
+GRID = TINY.replace('name = "tiny"', 'name = "grid"\ntrials = {trials}') + "[grid]\nalpha = [0.01, 0.05, 0.1, 0.2]\n"
+
+
+def with_pragma(monkeypatch: pytest.MonkeyPatch, pragma: str) -> None:
+    """Every SQLite connection made from now on runs ``pragma`` first: SQLite then refuses
+    writes as a read-only file (``query_only``) or a full disk (``max_page_count``) would, with
+    the same error codes (root can write any file, and a test cannot fill a disk)."""
+    real = sqlite3.connect
+
+    def connect(*args, **kwargs):
+        db = real(*args, **kwargs)
+        db.execute(pragma)
+        return db
+
+    monkeypatch.setattr(sqlite3, "connect", connect)
+
+
+def store_rows(path: Path) -> dict[str, tuple]:
+    with sqlite3.connect(path) as db:
+        assert db.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
+        return {r[0]: r[1:] for r in db.execute("SELECT key, status, attempts, metrics FROM trials")}
+
+
+def one_db_line(capsys: pytest.CaptureFixture[str], db: str, what: str) -> str:
+    _, err = capsys.readouterr()
+    assert err.count("\n") == 1 and err.startswith(f"cqi: error: --db {db}: "), err
+    assert what in err and "Traceback" not in err and "OperationalError" not in err, err
+    return err
+
+
+def test_a_sweep_whose_disk_fills_says_so_in_one_line_and_resumes(work, capsys, monkeypatch):
+    (work / "grid.toml").write_text(GRID.format(trials=1))
+    assert main(["sweep", "grid.toml", "--db", "r.sqlite", "--workers", "1", "--no-progress"]) == 0
+    done = store_rows(work / "r.sqlite")
+    (work / "grid.toml").write_text(GRID.format(trials=6))
+    with sqlite3.connect(work / "r.sqlite") as db:
+        pages = db.execute("PRAGMA page_count").fetchone()[0]
+    capsys.readouterr()
+    with monkeypatch.context() as m:
+        with_pragma(m, f"PRAGMA max_page_count = {pages + 4}")  # room for a few trials' results
+        assert main(["sweep", "grid.toml", "--db", "r.sqlite", "--workers", "1", "--no-progress"]) == 2
+    err = one_db_line(capsys, "r.sqlite", "the disk is full (database or disk is full); free space")
+    assert "run the same command again" in err
+    after = store_rows(work / "r.sqlite")
+    assert {k: after[k] for k in done} == done  # what was stored is intact
+    assert len(done) < sum(r[0] == "done" for r in after.values()) < 24  # it failed mid-sweep
+    assert main(["sweep", "grid.toml", "--db", "r.sqlite", "--workers", "1", "--no-progress"]) == 0
+    final = store_rows(work / "r.sqlite")
+    assert len(final) == 24 and all(r[0] == "done" and r[1] == 1 for r in final.values())  # none ran twice
+
+
+def test_a_store_that_cannot_be_written_is_one_line_and_unchanged(work, capsys, monkeypatch):
+    (work / "grid.toml").write_text(GRID.format(trials=1))
+    assert main(["sweep", "grid.toml", "--db", "r.sqlite", "--workers", "1", "--no-progress"]) == 0
+    (work / "grid.toml").write_text(GRID.format(trials=2))
+    before = store_rows(work / "r.sqlite")
+    capsys.readouterr()
+    with monkeypatch.context() as m:
+        with_pragma(m, "PRAGMA query_only = ON")
+        assert main(["sweep", "grid.toml", "--db", "r.sqlite", "--workers", "1", "--no-progress"]) == 2
+    one_db_line(capsys, "r.sqlite", "it cannot be written (attempt to write a readonly database)")
+    assert store_rows(work / "r.sqlite") == before
+
+
+@pytest.mark.parametrize("command", ["sweep", "reproduce"])
+def test_a_damaged_store_is_one_line_and_nothing_is_written_to_it(work, capsys, command):
+    (work / "grid.toml").write_text(GRID.format(trials=1))
+    assert main(["sweep", "grid.toml", "--db", "r.sqlite", "--workers", "1", "--no-progress"]) == 0
+    with sqlite3.connect(work / "r.sqlite") as db:
+        db.execute("PRAGMA journal_mode=DELETE")  # everything in the file itself
+    data = bytearray((work / "r.sqlite").read_bytes())
+    data[4 * 4096 : 4 * 4096 + 200] = b"\x0d\xff\xff\xff" * 50  # page 5 overwritten
+    (work / "r.sqlite").write_bytes(bytes(data))
+    argv = ["sweep", "grid.toml"] if command == "sweep" else ["reproduce", "--quick", "--out", "rep"]
+    capsys.readouterr()
+    assert main([*argv, "--db", "r.sqlite", "--workers", "1", "--no-progress"]) == 2
+    err = one_db_line(capsys, "r.sqlite", "the database file is damaged (database disk image is malformed")
+    assert "`sqlite3 r.sqlite .recover | sqlite3 r-recovered.sqlite`" in err
+    assert (work / "r.sqlite").read_bytes() == bytes(data)

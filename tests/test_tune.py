@@ -639,3 +639,89 @@ def test_help_documents_the_space_and_rules(capsys):
         "[procedure]",
     ):
         assert words in text, words
+
+
+# -- storage failures: one line naming --storage and the fix, the study left as it was ---------------
+@pytest.fixture
+def pragmas():
+    """PRAGMAs every new SQLAlchemy connection in this process runs (Optuna's storage): how a
+    test makes SQLite refuse writes as a read-only file (``query_only``) or a full disk
+    (``max_page_count``) would, with the same error codes."""
+    from sqlalchemy import event
+    from sqlalchemy.engine import Engine
+
+    given: list[str] = []
+
+    def on_connect(dbapi_connection, _record):
+        for pragma in given:
+            dbapi_connection.execute(pragma)
+
+    event.listen(Engine, "connect", on_connect)
+    yield given
+    event.remove(Engine, "connect", on_connect)
+
+
+def rows(file: Path) -> list[tuple]:
+    with sqlite3.connect(file) as db:
+        assert db.execute("PRAGMA integrity_check").fetchall() == [("ok",)]
+        return db.execute("SELECT trial_id, number, state FROM trials ORDER BY trial_id").fetchall()
+
+
+def one_storage_line(capsys, file: Path, what: str) -> str:
+    _, err = capsys.readouterr()
+    assert err.count("\n") == 1 and err.startswith(f"cqi: error: --storage sqlite:///{file}: {what} ("), err
+    assert "Traceback" not in err and "StorageInternalError" not in err and "Should not reach" not in err
+    return err
+
+
+def test_a_damaged_storage_is_one_line_and_nothing_is_written_to_it(tmp_path, capsys):
+    """A damaged page once gave a 101-line StorageInternalError traceback."""
+    assert tune(tmp_path, "d", trials=2)[0] == 0
+    file = tmp_path / "d.db"
+    data = bytearray(file.read_bytes())
+    data[4 * 4096 : 4 * 4096 + 200] = b"\x0d\xff\xff\xff" * 50  # page 5: a b-tree page, now garbage
+    file.write_bytes(bytes(data))
+    capsys.readouterr()
+    assert tune(tmp_path, "d", trials=4)[0] == 2
+    err = one_storage_line(capsys, file, "the database file is damaged")
+    recovered = tmp_path / "d-recovered.db"
+    assert f"`sqlite3 {file} .recover | sqlite3 {recovered}` and use {recovered}" in err
+    assert file.read_bytes() == bytes(data) and sorted(p.name for p in tmp_path.glob("d.db*")) == ["d.db"]
+
+
+def test_a_storage_that_cannot_be_written_is_one_line_and_unchanged(tmp_path, capsys, pragmas):
+    """A read-only file or filesystem (SQLITE_READONLY; here from ``PRAGMA query_only``, as root
+    can write any file): once 109 lines."""
+    assert tune(tmp_path, "r", trials=2)[0] == 0
+    file = tmp_path / "r.db"
+    before, data = rows(file), file.read_bytes()
+    capsys.readouterr()
+    pragmas.append("PRAGMA query_only = ON")
+    assert tune(tmp_path, "r", trials=4)[0] == 2
+    err = one_storage_line(capsys, file, "it cannot be written")
+    assert "attempt to write a readonly database" in err and "make the file and its folder writable" in err
+    pragmas.clear()
+    assert rows(file) == before and file.read_bytes() == data
+
+
+def test_a_disk_that_fills_mid_study_is_one_line_and_the_study_resumes(tmp_path, capsys, pragmas):
+    """The database may grow one page only (``PRAGMA max_page_count``: SQLITE_FULL, the error a
+    full disk gives): a trial or two later the study cannot write, and says so in one line
+    (once 88 lines ending ``AssertionError: Should not reach.``); what it stored is intact and
+    the same command goes on once there is room."""
+    assert tune(tmp_path, "f", trials=2)[0] == 0
+    file = tmp_path / "f.db"
+    first = {t.number: t.values for t in complete(load(f"sqlite:///{file}", "f"))}
+    with sqlite3.connect(file) as db:
+        pages = db.execute("PRAGMA page_count").fetchone()[0]
+    capsys.readouterr()
+    pragmas.append(f"PRAGMA max_page_count = {pages + 1}")
+    assert tune(tmp_path, "f", trials=30)[0] == 2
+    one_storage_line(capsys, file, "the disk is full")
+    pragmas.clear()
+    rows(file)  # (integrity checked)
+    study = load(f"sqlite:///{file}", "f")
+    assert {t.number: t.values for t in complete(study) if t.number in first} == first
+    assert len(complete(study)) < 30
+    assert tune(tmp_path, "f", trials=len(complete(study)) + 2)[0] == 0  # room again: it resumes
+    assert {t.number: t.values for t in complete(load(f"sqlite:///{file}", "f")) if t.number in first} == first

@@ -7,16 +7,24 @@ running, which are still ``pending`` and run again next time; a ``done`` trial n
 A lock file beside the store's real file (symbolic links resolved) keeps two sweeps from sharing
 a store. ``ResultsStore(path, read_only=True)`` reads a store, even while a sweep writes it,
 without creating or changing anything.
+
+A store that cannot be used (a damaged file, a read-only file or filesystem, a full disk, a lock
+held too long) is a :class:`StoreError` of one line naming the store, what happened and the fix
+(:func:`database_problem`, which ``cqi tune`` uses for Optuna's storage too). A damaged file is
+found before anything is written to it (``PRAGMA quick_check`` when opened for writing), and a
+failed write is rolled back by SQLite: what the store held stays as it was.
 """
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
 import os
 import sqlite3
 import time
 import urllib.parse
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -64,6 +72,86 @@ class StoreError(RuntimeError):
     flag in front: ``--db results.sqlite: another sweep is using it``."""
 
 
+# What SQLite's failures mean for a user, and the fix: (error names, words in the message, what
+# happened, the fix). Error names are Python 3.11's ``sqlite_errorname``; the words match older
+# Pythons and SQLAlchemy's wrapped messages.
+PROBLEMS = (
+    (("SQLITE_FULL",), ("database or disk is full",), "the disk is full",
+     "free space on its disk (or move the file and give its new path), then run the same command again: "
+     "it goes on from what is stored, which the failed write left intact"),
+    (("SQLITE_READONLY",), ("readonly database", "read-only"), "it cannot be written",
+     "make the file and its folder writable (or copy the file to a writable place and give that path), "
+     "then run the command again"),
+    (("SQLITE_CORRUPT", "SQLITE_NOTADB"), ("malformed", "file is not a database"), "the database file is damaged",
+     "nothing was written to it; recover what it holds with `sqlite3 {file} .recover | sqlite3 {recovered}` and "
+     "use {recovered}, or start another file"),
+    (("SQLITE_BUSY", "SQLITE_LOCKED"), ("database is locked", "database table is locked"),
+     "another process kept it locked too long", "wait for that process to finish, then run the command again"),
+    (("SQLITE_IOERR",), ("disk i/o error",), "its disk failed to read or write it",
+     "check the disk (and that the file is on a local filesystem), then run the command again"),
+    (("SQLITE_CANTOPEN",), ("unable to open database file",), "the file cannot be opened",
+     "check that it and its folder exist and are readable and writable, then run the command again"),
+)  # fmt: skip
+
+
+def database_error(error: BaseException) -> BaseException | None:
+    """The database driver's error behind ``error`` (itself, or one of its causes and contexts:
+    Optuna and SQLAlchemy wrap SQLite's, and Optuna's own bookkeeping can fail on top of it), if any."""
+    try:
+        from sqlalchemy.exc import DBAPIError
+    except ImportError:  # (the sweeps need no SQLAlchemy)
+        DBAPIError = ()  # type: ignore[assignment,misc]
+    seen: set[int] = set()
+    todo = [error]
+    while todo:
+        e = todo.pop(0)
+        if id(e) in seen:
+            continue
+        seen.add(id(e))
+        if isinstance(e, sqlite3.Error):
+            return e
+        if isinstance(e, DBAPIError) and isinstance(e.orig, BaseException):
+            todo.insert(0, e.orig)
+            if not isinstance(e.orig, sqlite3.Error):
+                return e.orig  # another database's driver
+        todo += [c for c in (e.__cause__, e.__context__) if c is not None]
+    return None
+
+
+def database_problem(error: BaseException, file: str | os.PathLike[str] | None = None) -> str | None:
+    """``error`` (or what caused it) as a database failure in words: "the disk is full
+    (database or disk is full); free space ..."; None when no database failed. ``file``, the
+    database's file when known, is named in the fix."""
+    found = database_error(error)
+    if found is None:
+        return None
+    message = " ".join(str(found).split())[:200] or type(found).__name__
+    name = getattr(found, "sqlite_errorname", "") or ""
+    shown = Path(file) if file is not None else Path("FILE")
+    recovered = shown.with_name(f"{shown.stem}-recovered{shown.suffix}")
+    for names, words, what, fix in PROBLEMS:
+        if name.startswith(names) or any(w in message.lower() for w in words):
+            return f"{what} ({message}); {fix.format(file=shown, recovered=recovered)}"
+    return f"the database failed ({message}); run the command again, and if it fails again give another file"
+
+
+class StoreFailure(StoreError):
+    """A store that was open failed (a full disk, a damaged page, ...): :class:`StoreError`."""
+
+
+def guarded(method: Callable[..., Any]) -> Callable[..., Any]:
+    """A :class:`ResultsStore` method whose database failures become one-line StoreErrors."""
+
+    @functools.wraps(method)
+    def call(self: ResultsStore, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return method(self, *args, **kwargs)
+        except sqlite3.Error as e:
+            raise StoreFailure(f"{self.label}: {database_problem(e, self.path)}") from None
+
+    return call
+
+
 def check_store_path(path: str | os.PathLike[str], *, must_exist: bool = False) -> Path:
     """``path`` can be (or become) a results store: not a folder, in an existing folder, and
     either absent (unless ``must_exist``), empty, or an SQLite file. Raises :class:`StoreError`
@@ -99,15 +187,26 @@ class ResultsStore:
     def __init__(self, path: str | os.PathLike[str], *, read_only: bool = False) -> None:
         self.path = check_store_path(path, must_exist=read_only)
         self.read_only = read_only
+        self.label = str(path)
+        """How messages name the store (``--db results.sqlite`` once a command has opened it)."""
         self._lock_file: Any = None
+        real = self.path.resolve()
+        writable = os.access(real.parent, os.W_OK) and (not real.exists() or os.access(real, os.W_OK))
+        if not read_only and not writable:
+            raise StoreError(
+                f"{path}: it cannot be written (the file, its folder or its filesystem is read-only); "
+                "make them writable, or copy the file to a writable place and give that path"
+            )
         try:
             if read_only:
-                uri = "file:" + urllib.parse.quote(str(self.path.resolve())) + "?mode=ro"
+                # On read-only media no one can write it, and SQLite could not make the shared-memory
+                # file its WAL mode reads through: read it as immutable.
+                uri = "file:" + urllib.parse.quote(str(real)) + "?mode=ro" + ("" if writable else "&immutable=1")
                 self.db = sqlite3.connect(uri, uri=True, timeout=30.0, isolation_level=None)
             else:
                 self.db = sqlite3.connect(self.path, timeout=30.0, isolation_level=None)
         except sqlite3.Error as e:
-            raise StoreError(f"{path}: cannot open it ({e})") from None
+            raise StoreError(f"{path}: cannot open it: {database_problem(e, path)}") from None
         self.db.row_factory = sqlite3.Row
         try:
             self._check_schema(path)
@@ -130,17 +229,22 @@ class ResultsStore:
                     found = "no schema version" if row is None else f"results schema {row['value']}"
                     raise StoreError(f"{path}: has {found}; this cqi reads and writes schema {SCHEMA_VERSION}")
             if not self.read_only:
+                if tables:  # nothing is written into a damaged file
+                    check = [r[0] for r in self.db.execute("PRAGMA quick_check(3)")]
+                    if check != ["ok"]:
+                        raise sqlite3.DatabaseError(f"database disk image is malformed ({'; '.join(check)})")
                 self.db.execute("PRAGMA journal_mode=WAL")
                 self.db.execute("PRAGMA synchronous=NORMAL")
                 self.db.executescript(SCHEMA)
                 if not tables:
                     self.db.execute("INSERT INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
         except sqlite3.Error as e:
-            raise StoreError(f"{path}: cannot use it as a results store ({e})") from None
+            raise StoreError(f"{path}: cannot use it as a results store: {database_problem(e, path)}") from None
 
     def close(self) -> None:
         self.unlock()
-        self.db.close()
+        with contextlib.suppress(sqlite3.Error):
+            self.db.close()
 
     def __enter__(self) -> ResultsStore:
         return self
@@ -182,13 +286,20 @@ class ResultsStore:
     # -- writing -------------------------------------------------------------------------------
     @contextmanager
     def transaction(self) -> Iterator[sqlite3.Connection]:
-        self.db.execute("BEGIN IMMEDIATE")
+        """One transaction: committed whole, or rolled back (SQLite rolls back a failed write
+        itself; a failure is a :class:`StoreFailure` naming the store and the fix)."""
         try:
-            yield self.db
-        except BaseException:
-            self.db.execute("ROLLBACK")
-            raise
-        self.db.execute("COMMIT")
+            self.db.execute("BEGIN IMMEDIATE")
+            try:
+                yield self.db
+                self.db.execute("COMMIT")
+            except BaseException:
+                if self.db.in_transaction:
+                    with contextlib.suppress(sqlite3.Error):
+                        self.db.execute("ROLLBACK")
+                raise
+        except sqlite3.Error as e:
+            raise StoreFailure(f"{self.label}: {database_problem(e, self.path)}") from None
 
     def add(self, trials: Iterable[Trial]) -> None:
         """Register trials (those already known keep their rows and results)."""
@@ -228,11 +339,13 @@ class ResultsStore:
             )
 
     # -- reading -------------------------------------------------------------------------------
+    @guarded
     def experiments(self) -> list[str]:
         """The experiments with trials in the store, in the order they were first added."""
         rows = self.db.execute("SELECT experiment, MIN(rowid) AS first FROM trials GROUP BY experiment ORDER BY first")
         return [r["experiment"] for r in rows]
 
+    @guarded
     def trials(self, experiment: str | None = None) -> list[dict[str, Any]]:
         """Every trial, whatever its status, decoded: ``key``, ``spec``, ``status``, ``attempts``,
         ``started``, ``finished``, ``worker``, ``error``, and ``metrics``, ``snapshots``,
@@ -243,12 +356,14 @@ class ResultsStore:
         ).fetchall()
         return [decode(r) for r in rows]
 
+    @guarded
     def pending(self, keys: Iterable[str]) -> list[dict[str, Any]]:
         """The specs of the given trials that are not done yet (pending or failed), in order."""
         wanted = list(keys)
         status = {r["key"]: r for r in self.db.execute("SELECT key, status, spec FROM trials")}
         return [json.loads(status[k]["spec"]) for k in wanted if status[k]["status"] != "done"]
 
+    @guarded
     def counts(self, keys: Iterable[str]) -> dict[str, int]:
         """How many of the given trials are pending, done, failed."""
         status = dict(self.db.execute("SELECT key, status FROM trials").fetchall())
@@ -257,6 +372,7 @@ class ResultsStore:
             out[status[k]] = out.get(status[k], 0) + 1
         return out
 
+    @guarded
     def results(self, experiment: str | None = None, keys: Iterable[str] | None = None) -> list[dict[str, Any]]:
         """Finished trials with their spec, metrics, snapshots and policy, decoded."""
         rows = self.db.execute(
@@ -268,6 +384,7 @@ class ResultsStore:
         wanted = None if keys is None else set(keys)
         return [decode(r) for r in rows if wanted is None or r["key"] in wanted]
 
+    @guarded
     def row(self, key: str) -> dict[str, Any] | None:
         r = self.db.execute("SELECT * FROM trials WHERE key = ?", (key,)).fetchone()
         return None if r is None else dict(r)

@@ -216,6 +216,7 @@ def open_store(db: str | os.PathLike[str], flag: str = "--db") -> ResultsStore:
         store = ResultsStore(db)
     except StoreError as e:
         raise StoreError(f"{flag} {e}") from None
+    store.label = f"{flag} {db}"
     try:
         store.lock()
     except StoreError as e:

@@ -74,7 +74,7 @@ import sqlite3
 import sys
 import time
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -84,6 +84,7 @@ from optuna.trial import FrozenTrial, TrialState
 
 from cqi.envs.making import EnvChoice
 from cqi.experiments.procedure import Procedure, run_procedure
+from cqi.experiments.store import StoreError, database_problem
 from cqi.experiments.tune_space import PROCEDURE, PROCEDURE_ADDED_LATER, SearchSpace, is_plain, show_value
 from cqi.learners.base import learner_classes
 from cqi.training.evaluation import evaluate
@@ -491,8 +492,11 @@ def storage_url(text: str) -> str:
         try:
             with contextlib.closing(sqlite3.connect(f"file:{file}?mode=ro", uri=True, timeout=SQLITE_TIMEOUT)) as db:
                 tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+                check = [row[0] for row in db.execute("PRAGMA quick_check(3)")] if tables else ["ok"]
+            if check != ["ok"]:  # found before Optuna writes anything into it
+                raise sqlite3.DatabaseError(f"database disk image is malformed ({'; '.join(check)})")
         except sqlite3.Error as e:
-            raise ValueError(f"--storage {text}: cannot read {file} ({e})") from None
+            raise StoreError(f"--storage {text}: {database_problem(e, file)}") from None
         if tables and "studies" not in tables:
             raise ValueError(f"--storage {text}: {file} is a database of something else (no Optuna study tables)")
     return f"{prefix}:///{file}"
@@ -522,8 +526,43 @@ def open_storage(url: str, heartbeat: int | None = None) -> optuna.storages.RDBS
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
             return optuna.storages.RDBStorage(url, **kwargs)
     except Exception as e:  # SQLAlchemy's errors for unusable URLs, drivers or files
+        problem = database_problem(e, storage_file(url))
+        if problem is not None:
+            raise StoreError(f"--storage {url}: {problem}") from None
         first = (str(e).strip().splitlines() or [type(e).__name__])[0]
         raise ValueError(f"--storage {url}: cannot open it ({first})") from None
+
+
+@contextlib.contextmanager
+def storage_errors(url: str) -> Iterator[None]:
+    """Inside this block a failure of the study's storage (a damaged page, a read-only file or
+    filesystem, a full disk; however deep Optuna and SQLAlchemy wrap it) is a one-line
+    :class:`~cqi.experiments.store.StoreError` naming ``--storage`` and the fix. SQLite rolls
+    the failed write back, so the study keeps what it held (a trial that was running stays
+    RUNNING and is retried by the next run, as after ``kill -9``)."""
+    try:
+        yield
+    except (KeyboardInterrupt, StoreError):
+        raise
+    except Exception as e:
+        problem = database_problem(e, storage_file(url))
+        if problem is None:
+            raise
+        raise StoreError(f"--storage {url}: {problem}") from None
+
+
+def storage_file(url: str) -> str | None:
+    """The file of an SQLite storage URL (None for other databases)."""
+    prefix, sep, path = url.partition(":///")
+    return path if prefix.startswith("sqlite") and sep else None
+
+
+def job_error(settings: TuneSettings, error: Exception) -> str:
+    """A job's failure as the one line the driver reports."""
+    problem = database_problem(error, storage_file(settings.storage))
+    if problem is not None:
+        return f"--storage {settings.storage}: {problem}"
+    return f"{type(error).__name__}: {' '.join(str(error).split())}"
 
 
 FLAG_OF = {
@@ -632,7 +671,7 @@ def job_main(settings: TuneSettings, job: int, results: Any, deadline: float | N
     except KeyboardInterrupt:
         results.put((job, "interrupted"))
     except Exception as e:
-        results.put((job, f"{type(e).__name__}: {' '.join(str(e).split())}"))
+        results.put((job, job_error(settings, e)))
 
 
 def ray_job(settings: TuneSettings, deadline: float | None) -> str | None:
@@ -640,7 +679,7 @@ def ray_job(settings: TuneSettings, deadline: float | None) -> str | None:
     try:
         work(settings, deadline=deadline)
     except Exception as e:
-        return f"{type(e).__name__}: {' '.join(str(e).split())}"
+        return job_error(settings, e)
     return None
 
 
@@ -665,7 +704,13 @@ def study_progress(study: optuna.Study) -> tuple[int, str]:
 
 def run_tune(settings: TuneSettings, *, progress: bool = False) -> RunOutcome:
     """Run the study to ``settings.trials`` COMPLETE trials with ``settings.jobs`` jobs (in this
-    process for one job, else processes here or Ray tasks)."""
+    process for one job, else processes here or Ray tasks); a failure of the storage is one
+    StoreError line (:func:`storage_errors`)."""
+    with storage_errors(settings.storage):
+        return _run_tune(settings, progress)
+
+
+def _run_tune(settings: TuneSettings, progress: bool) -> RunOutcome:
     from tqdm.auto import tqdm
 
     quiet_optuna()
@@ -745,7 +790,7 @@ def run_in_processes(
                 break
             if message:
                 errors.append(message)
-    except KeyboardInterrupt:
+    except BaseException:  # Ctrl-C, or the storage failing under the driver too: no job outlives it
         with sigint_ignored():
             stop_processes(procs)
         raise
@@ -881,6 +926,20 @@ def finish(
     command: str = "",
 ) -> Finished:
     """Write front.md, trials.csv and front.png into ``out`` (and the preset), and say what the study holds."""
+    with storage_errors(settings.storage):
+        return _finish(settings, outcome, out, pick, preset_out, preset_name, confirm_seeds, command)
+
+
+def _finish(
+    settings: TuneSettings,
+    outcome: RunOutcome,
+    out: Path,
+    pick: Any,
+    preset_out: str | None,
+    preset_name: str | None,
+    confirm_seeds: int,
+    command: str,
+) -> Finished:
     from cqi.experiments import tune_report as rep
     from cqi.files import write_text
 
@@ -898,7 +957,7 @@ def finish(
         "sampler": f"TPE (multi-objective), --sampler-seed {settings.sampler_seed}, "
         f"{settings.n_startup} random trials first",
     }
-    problems = list(outcome.errors)
+    problems = list(dict.fromkeys(outcome.errors))  # (every job reports the same storage failure)
     code = 1 if problems else 0
     lines = [
         f"study {settings.study}: {rep.describe_counts(rows)} "
@@ -915,7 +974,7 @@ def finish(
             "lower the floor (--prune-below, --prune-above-nodes) or widen the search"
         )
         code = 1
-    elif outcome.stopped == "incomplete":
+    elif outcome.stopped == "incomplete" and not any(e.startswith("--storage ") for e in problems):
         problems.append(f"only {outcome.complete_after} of {settings.trials} trials are complete; run again to go on")
         code = 1
     picked_text = None
