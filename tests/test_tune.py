@@ -5,6 +5,7 @@ command can be called wrongly."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import os
 import re
@@ -140,41 +141,81 @@ def test_same_sampler_seed_same_trials(tmp_path, capsys):
 
 
 # -- resuming and sharing ------------------------------------------------------------------------
-def wait_for(predicate, timeout: float = 60.0, what: str = "") -> None:
-    end = time.time() + timeout
-    while time.time() < end:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
-
-
 def study_state(db: str, name: str) -> list[tuple[int, str, int]]:
     """(number, state, seeds done) of every trial, or [] before the study exists."""
+    return [(n, state, seeds) for n, state, seeds, _, _ in trial_rows(db, name)]
+
+
+def trial_rows(db: str, name: str) -> list[tuple[int, str, int, int, bool]]:
+    """(number, state, seeds done, parameters stored, whether its draw is recorded) of every
+    trial of study ``name``, read straight from Optuna's tables (fast, and never waiting long
+    for a writer); [] before the study exists or while a writer holds the file locked."""
+    import json
+
+    file = db.removeprefix("sqlite:///")
     try:
-        study = load(db, name)
-    except (KeyError, Exception):
+        with contextlib.closing(sqlite3.connect(f"file:{file}?mode=ro", uri=True, timeout=1.0)) as con:
+            trials = con.execute(
+                "SELECT t.trial_id, t.number, t.state FROM trials t JOIN studies s ON s.study_id = t.study_id "
+                "WHERE s.study_name = ? ORDER BY t.number",
+                (name,),
+            ).fetchall()
+            params = dict(con.execute("SELECT trial_id, COUNT(*) FROM trial_params GROUP BY trial_id").fetchall())
+            attrs = con.execute("SELECT trial_id, key, value_json FROM trial_user_attributes").fetchall()
+    except sqlite3.Error:
         return []
-    return [(t.number, t.state.name, len(t.user_attrs.get("seeds", []))) for t in study.trials]
+    seeds = {tid: len(json.loads(value)) for tid, key, value in attrs if key == "seeds"}
+    recorded = {tid for tid, key, _ in attrs if key == "params"}
+    return [(n, state, seeds.get(tid, 0), params.get(tid, 0), tid in recorded) for tid, n, state in trials]
+
+
+def kill_when(
+    proc: subprocess.Popen, db: str, name: str, predicate, what: str, sig: int = signal.SIGKILL, timeout: float = 120.0
+) -> list:
+    """Send ``sig`` to ``proc`` at a moment its study satisfies ``predicate``, and return the
+    trial rows it was sent at. Once a read of the running process's study looks right, the
+    process is stopped (SIGSTOP) and the study read again: what that read shows is what the
+    signal lands on (SIGKILL at once; SIGINT when the process continues, before it can finish a
+    trial). Reading, then signalling a running process let it finish the trial it was seen in
+    and start the next one in between: the race behind a failure of the kill -9 test."""
+    end = time.time() + timeout
+    try:
+        while time.time() < end and proc.poll() is None:
+            if predicate(trial_rows(db, name)):
+                proc.send_signal(signal.SIGSTOP)
+                try:
+                    rows = trial_rows(db, name)
+                    if predicate(rows):
+                        proc.send_signal(sig)
+                        if sig == signal.SIGKILL:
+                            proc.wait()
+                        return rows
+                finally:
+                    if proc.poll() is None:
+                        proc.send_signal(signal.SIGCONT)
+            time.sleep(0.02)
+    except BaseException:
+        proc.kill()
+        proc.wait()
+        raise
+    proc.kill()
+    proc.wait()
+    raise AssertionError(f"never saw {what}")
 
 
 def test_resume_after_kill_9_mid_trial(tmp_path):
     db = f"sqlite:///{tmp_path}/k.db"
     args = cli(*TINY, "--seeds", "3", "--steps", "300000", "--trials", "6", "--storage", db, "--study", "k")
-    first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path)
-    try:
-        wait_for(
-            lambda: (
-                sum(s == "COMPLETE" for _, s, _ in study_state(db, "k")) >= 2
-                and any(s == "RUNNING" and n >= 1 for _, s, n in study_state(db, "k"))
-            ),
-            what="two COMPLETE trials and one halfway",
-        )
-    finally:
-        first.send_signal(signal.SIGKILL)
-        first.wait()
+    first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
+
+    def halfway(rows) -> bool:
+        done = sum(s == "COMPLETE" for _, s, *_ in rows)
+        return done >= 2 and any(s == "RUNNING" and n >= 1 for _, s, n, *_ in rows)
+
+    seen = kill_when(first, db, "k", halfway, "two COMPLETE trials and one halfway")
     before = load(db, "k")
     killed = [t.number for t in before.trials if t.state.name == "RUNNING"]
+    assert killed == [n for n, s, *_ in seen if s == "RUNNING"]  # the trial seen halfway is the one killed
     kept = {t.number: t.values for t in complete(before)}
     assert killed and len(kept) >= 2
     done = subprocess.run(args, capture_output=True, text=True, cwd=tmp_path, timeout=120)
@@ -186,6 +227,94 @@ def test_resume_after_kill_9_mid_trial(tmp_path):
         assert after.trials[n].state.name == "FAIL"
         retries = [t for t in after.trials if t.system_attrs.get("failed_trial") == n]
         assert len(retries) == 1 and retries[0].params == after.trials[n].params
+        assert len(after.trials[n].params) == len(SPACES["cqi"])
+
+
+# The tune command with a test-only delay widening one window of a trial's life (the module's
+# functions wrapped in the child process; nothing in the package knows of it).
+SLOW = {
+    "storing its parameters": (
+        "from cqi.experiments import tune_space\n"
+        "real = tune_space.Dim.suggest\n"
+        "def slow(self, trial, name):\n"
+        "    value = real(self, trial, name)\n"
+        "    time.sleep(0.3)  # Optuna has stored this parameter; the next is not drawn yet\n"
+        "    return value\n"
+        "tune_space.Dim.suggest = slow\n"
+    ),
+    "before its draw": (
+        "from cqi.experiments import tune\n"
+        "real = tune.Quota.wait\n"
+        "def slow(self, study, trial):\n"
+        "    time.sleep(2.0)  # the trial is RUNNING and has drawn nothing yet\n"
+        "    return real(self, study, trial)\n"
+        "tune.Quota.wait = slow\n"
+    ),
+}
+
+
+def slowed_cli(window: str, *args: str) -> list[str]:
+    code = f"import time\n{SLOW[window]}from cqi.cli.main import run_and_exit\nrun_and_exit()\n"
+    return [sys.executable, "-c", code, "tune", *args]
+
+
+@pytest.mark.parametrize("window", list(SLOW))
+def test_a_trial_killed_before_its_configuration_is_recorded_is_not_retried_with_other_values(tmp_path, window):
+    """kill -9 while Optuna stores a trial's parameters one by one (or before it draws any): a
+    copy of the trial would hold some of them or none and draw the rest anew, a configuration no
+    trial had (the kill -9 test once failed so, its kill landing on the next trial:
+    ``{...} == {}``). Such a trial decided nothing: it stays FAIL, and the study goes on."""
+    dims = len(SPACES["cqi"])
+    db = f"sqlite:///{tmp_path}/w.db"
+    args = [*TINY, "--trials", "4", "--storage", db, "--study", "w"]
+
+    def wanted(rows) -> bool:
+        if window == "storing its parameters":
+            return any(s == "RUNNING" and 1 <= p < dims for _, s, _, p, _ in rows)
+        return any(s == "COMPLETE" for _, s, *_ in rows) and any(s == "RUNNING" and p == 0 for _, s, _, p, _ in rows)
+
+    slowed = subprocess.Popen(slowed_cli(window, *args), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    seen = kill_when(slowed, db, "w", wanted, f"a trial killed {window}")
+    killed = [n for n, s, *_ in seen if s == "RUNNING"]
+    assert len(killed) == 1 and not any(recorded for n, _, _, _, recorded in seen if n in killed)
+    done = subprocess.run(cli(*args), capture_output=True, text=True, cwd=tmp_path, timeout=120)
+    assert done.returncode == 0, done.stderr
+    study = load(db, "w")
+    assert study.trials[killed[0]].state.name == "FAIL"
+    assert not [t.number for t in study.trials if t.system_attrs.get("failed_trial") == killed[0]]
+    assert len(complete(study)) == 4
+    for t in complete(study):  # every scored trial has its whole configuration
+        assert len(t.params) == dims and "params" in t.user_attrs
+
+
+def test_the_retry_rule_keeps_a_configuration_whole():
+    """Unit test of the retry callback: a recorded draw is retried with it; a half-stored draw
+    is not retried; an enqueued point killed before its draw is retried with its values."""
+    from cqi.experiments.tune import RetryWithConfiguration
+
+    study = optuna.create_study(directions=["maximize", "minimize"])
+    dist = {"alpha": optuna.distributions.FloatDistribution(0.001, 0.8, log=True),
+            "num_splits": optuna.distributions.IntDistribution(2, 9)}  # fmt: skip
+
+    def failed(params, user_attrs=None, system_attrs=None, number=0):
+        t = optuna.trial.create_trial(
+            state=optuna.trial.TrialState.FAIL, params=params, distributions={k: dist[k] for k in params},
+            user_attrs=user_attrs or {}, system_attrs=system_attrs or {},
+        )  # fmt: skip
+        t.number = number
+        return t
+
+    retry = RetryWithConfiguration(max_retry=2)
+    retry(study, failed({"alpha": 0.1, "num_splits": 3}, {"params": {"alpha": 0.1, "num_splits": 3}}, number=5))
+    retry(study, failed({"alpha": 0.2}, number=6))  # killed while storing: no record
+    retry(study, failed({}, {"enqueued": {"alpha": 0.3}}, {"fixed_params": {"alpha": 0.3}}, number=7))
+    retry(study, failed({"alpha": 0.4, "num_splits": 4}, {"params": {}}, {"retry_history": [1, 2]}, number=8))
+    waiting = study.get_trials(states=(optuna.trial.TrialState.WAITING,))
+    assert [(t.params, t.system_attrs["failed_trial"], t.system_attrs["retry_history"]) for t in waiting] == [
+        ({"alpha": 0.1, "num_splits": 3}, 5, [5]),
+        ({}, 7, [7]),
+    ]
+    assert waiting[1].system_attrs["fixed_params"] == {"alpha": 0.3}  # the enqueued values, drawn as such
 
 
 def test_two_processes_on_one_storage_complete_exactly_the_asked_trials(tmp_path):
@@ -221,8 +350,8 @@ def test_ctrl_c_fails_the_running_trial_and_queues_it_again(tmp_path):
     db = f"sqlite:///{tmp_path}/c.db"
     args = cli(*TINY, "--seeds", "3", "--steps", "300000", "--trials", "50", "--storage", db, "--study", "c")
     p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-    wait_for(lambda: any(s == "RUNNING" and n >= 1 for _, s, n in study_state(db, "c")), what="a trial halfway")
-    p.send_signal(signal.SIGINT)
+    halfway = lambda rows: any(s == "RUNNING" and n >= 1 for _, s, n, *_ in rows)  # noqa: E731
+    kill_when(p, db, "c", halfway, "a trial halfway", sig=signal.SIGINT)
     _, err = p.communicate(timeout=60)
     assert p.returncode == 130 and err == "cqi: interrupted\n", err
     study = load(db, "c")
@@ -725,3 +854,23 @@ def test_a_disk_that_fills_mid_study_is_one_line_and_the_study_resumes(tmp_path,
     assert len(complete(study)) < 30
     assert tune(tmp_path, "f", trials=len(complete(study)) + 2)[0] == 0  # room again: it resumes
     assert {t.number: t.values for t in complete(load(f"sqlite:///{file}", "f")) if t.number in first} == first
+
+
+@pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
+def test_a_trial_killed_before_its_first_heartbeat_is_failed_too(tmp_path):
+    """A process killed between asking for a trial and its heartbeat thread's first beat left a
+    RUNNING trial without any heartbeat, which Optuna never fails: every later run waited for it
+    forever (the quota counts it as ahead). Past the grace period it is failed like a stale one."""
+    from cqi.experiments.tune import open_storage
+
+    storage = open_storage(f"sqlite:///{tmp_path}/h.db", heartbeat=1)  # grace: 4 s
+    study = optuna.create_study(study_name="h", storage=storage, directions=["maximize", "minimize"])
+    silent = storage.create_new_trial(study._study_id)  # RUNNING, as ask() leaves it, no heartbeat yet
+    beating = storage.create_new_trial(study._study_id)
+    storage.record_heartbeat(beating)
+    optuna.storages.fail_stale_trials(study)
+    assert storage.get_trial(silent).state.name == "RUNNING"  # within the grace period: alive
+    time.sleep(4.5)
+    storage.record_heartbeat(beating)  # (still beating)
+    optuna.storages.fail_stale_trials(study)
+    assert storage.get_trial(silent).state.name == "FAIL" and storage.get_trial(beating).state.name == "RUNNING"

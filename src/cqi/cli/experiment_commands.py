@@ -145,7 +145,8 @@ size of the tree the procedure chose. It is recorded in each trial and in the pr
 
 Storage: the study lives in Optuna's RDB storage (--storage, e.g. sqlite:///tune.db) under
 --study; run the same command again to resume it (also after kill -9: a trial whose process died
-is failed after 4 x --heartbeat seconds without a heartbeat and queued again with its parameters).
+is failed after 4 x --heartbeat seconds without a heartbeat and queued again with its parameters;
+one killed before all its parameters were drawn decided nothing and is not queued again).
 --trials counts COMPLETE trials over every run, so a rerun runs only the missing ones; processes
 sharing the study (--jobs J here, J Ray tasks with --ray, or other cqi tune commands) complete
 exactly --trials together. Every setting of the protocol (--env, --algo, --seeds, --steps,

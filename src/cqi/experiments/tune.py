@@ -31,9 +31,14 @@ objectives.
 
 **Storage.** The study lives in Optuna's RDB storage (``sqlite:///FILE``, or any SQLAlchemy URL).
 Each process records a heartbeat of its running trial every ``heartbeat`` seconds; a trial whose
-heartbeat is older than ``4 * heartbeat`` seconds (its process was killed) is marked FAIL by the
-next process that looks, and Optuna's ``RetryHeartbeatStaleTrialCallback`` puts a copy of it (same
-parameters) in the queue. ``trials`` counts COMPLETE trials across every run on the study: a rerun
+heartbeat is older than ``4 * heartbeat`` seconds (its process was killed), or that has had none
+for that long since it started (killed before its first beat: :class:`HeartbeatStorage`), is
+marked FAIL by the next process that looks, and :class:`RetryWithConfiguration` puts a copy of it with the same
+configuration in the queue. A trial's configuration exists once the whole draw is recorded (the
+user attribute ``params``, written in one step after every parameter is drawn): a trial killed
+before that, while Optuna stores its parameters one by one, decided nothing and is not retried
+(a retry would draw other values for the parameters it had not stored), except that an enqueued
+point is retried with its enqueued values. ``trials`` counts COMPLETE trials across every run on the study: a rerun
 after ``kill -9`` runs just the missing ones. Several processes share a study (``--jobs J``: J
 processes on this machine, each calling ``study.optimize``; ``--ray``: J Ray tasks each doing the
 same), and together complete exactly ``trials`` trials: a trial that starts when the trials
@@ -61,6 +66,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import datetime
 import hashlib
 import inspect
 import json
@@ -366,12 +372,12 @@ class Objective:
         self.quota.wait(trial.study, trial)
         drawn = {**self.suggest(trial), **trial.user_attrs.get("enqueued", {})}  # an enqueued point's exact values
         params, schedule, procedure = s.space.split({**s.space.fixed, **drawn})
-        trial.set_user_attr("params", params)
+        seeds: list[dict] = []
         trial.set_user_attr("schedule", {**schedule, "epsilon_duration": epsilon_duration(schedule, s.protocol.steps)})
         trial.set_user_attr("procedure", procedure)
         trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
-        seeds: list[dict] = []
         trial.set_user_attr("seeds", seeds)
+        trial.set_user_attr(RECORDED, params)  # last: the whole draw is stored, the trial has its configuration
         started = time.perf_counter()
         for index in range(s.protocol.seeds):
             try:
@@ -502,6 +508,79 @@ def storage_url(text: str) -> str:
     return f"{prefix}:///{file}"
 
 
+RECORDED = "params"
+"""The user attribute written, in one step, once a trial's whole draw is stored: its configuration."""
+
+
+class RetryWithConfiguration:
+    """What Optuna's ``RetryHeartbeatStaleTrialCallback`` does for a trial whose process died
+    (a copy, WAITING, with its parameters, user and system attributes, up to ``max_retry``
+    times), but only for a trial whose configuration was decided: its draw recorded
+    (:data:`RECORDED`), or an enqueued point's fixed values. A trial killed while Optuna stored
+    its parameters one by one holds only some of them; a copy would draw the others anew, a
+    configuration no trial had. Such a trial ran nothing: it stays FAIL, and the next trial
+    draws as any new one."""
+
+    def __init__(self, max_retry: int | None = 2) -> None:
+        self.max_retry = max_retry
+
+    def __call__(self, study: optuna.Study, trial: FrozenTrial) -> None:
+        decided = RECORDED in trial.user_attrs or "fixed_params" in trial.system_attrs
+        if not decided:
+            return
+        history = [*trial.system_attrs.get("retry_history", []), trial.number]
+        if self.max_retry is not None and len(history) > self.max_retry:
+            return
+        system_attrs = {**trial.system_attrs, "failed_trial": trial.system_attrs.get("failed_trial", trial.number)}
+        system_attrs["retry_history"] = history
+        recorded = RECORDED in trial.user_attrs
+        study.add_trial(
+            optuna.trial.create_trial(
+                state=TrialState.WAITING,
+                params=trial.params if recorded else {},
+                distributions=trial.distributions if recorded else {},
+                user_attrs=trial.user_attrs,
+                system_attrs=system_attrs,
+            )
+        )
+
+
+class HeartbeatStorage(optuna.storages.RDBStorage):
+    """Optuna's RDB storage, which counts one more kind of trial as dead: a RUNNING trial with no
+    heartbeat at all, started more than the grace period ago. Optuna skips those (a trial only
+    gets a heartbeat once its process has started the heartbeat thread, after asking for the
+    trial and sampling it), so a ``kill -9`` in that moment left a trial RUNNING for good, and
+    every later run waited for it forever (it counts as ahead of the others)."""
+
+    def _get_stale_trial_ids(self, study_id: int) -> list[int]:
+        stale = super()._get_stale_trial_ids(study_id)
+        with contextlib.suppress(Exception):  # (an Optuna whose tables differ: its own rule alone)
+            stale += [t for t in self.silent_trial_ids(study_id) if t not in stale]
+        return stale
+
+    def silent_trial_ids(self, study_id: int) -> list[int]:
+        """RUNNING trials of the study started over the grace period ago without a heartbeat."""
+        from optuna.storages._rdb import models
+        from optuna.storages._rdb.storage import _create_scoped_session
+
+        assert self.heartbeat_interval is not None
+        grace = self.grace_period if self.grace_period is not None else 2 * self.heartbeat_interval
+        trial = models.TrialModel
+        with _create_scoped_session(self.scoped_session) as session:
+            rows = (
+                session.query(trial.trial_id)
+                .filter(trial.study_id == study_id, trial.state == TrialState.RUNNING, ~trial.heartbeats.any())
+                .all()
+            )
+        silent = []
+        for (trial_id,) in rows:
+            start = self.get_trial(trial_id).datetime_start
+            now = datetime.datetime.now(start.tzinfo) if start is not None and start.tzinfo else datetime.datetime.now()
+            if start is not None and (now - start).total_seconds() > grace:
+                silent.append(trial_id)
+        return silent
+
+
 def open_storage(url: str, heartbeat: int | None = None) -> optuna.storages.RDBStorage:
     """Optuna's RDB storage at ``url`` (checked by :func:`storage_url`), with heartbeats and the
     retry of stale trials when ``heartbeat`` is given."""
@@ -509,22 +588,18 @@ def open_storage(url: str, heartbeat: int | None = None) -> optuna.storages.RDBS
     if url.startswith("sqlite"):
         kwargs["engine_kwargs"] = {"connect_args": {"timeout": SQLITE_TIMEOUT}}
     if heartbeat:
-        retry_class = getattr(optuna.storages, "RetryHeartbeatStaleTrialCallback", None)
-        retry_class = retry_class or optuna.storages.RetryFailedTrialCallback
         accepted = inspect.signature(optuna.storages.RDBStorage).parameters
         callback_name = (
             "heartbeat_stale_trial_callback"
             if "heartbeat_stale_trial_callback" in accepted
             else "failed_trial_callback"
         )
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            kwargs.update(heartbeat_interval=heartbeat, grace_period=4 * heartbeat)
-            kwargs[callback_name] = retry_class(max_retry=2)
+        kwargs.update(heartbeat_interval=heartbeat, grace_period=4 * heartbeat)
+        kwargs[callback_name] = RetryWithConfiguration(max_retry=2)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            return optuna.storages.RDBStorage(url, **kwargs)
+            return (HeartbeatStorage if heartbeat else optuna.storages.RDBStorage)(url, **kwargs)
     except Exception as e:  # SQLAlchemy's errors for unusable URLs, drivers or files
         problem = database_problem(e, storage_file(url))
         if problem is not None:
