@@ -75,7 +75,16 @@ def test_packaged_configs_parse_full_and_quick():
         ('name = "x"\nenv = "E"\nalgo = "cqi"\n[params]\nhistory_min_size = 5', "is not a cqi hyperparameter"),
         ('name = "x"\nenv = "E"\nalgo = "cqi"\n[grid]\nalpha = []', "grid.alpha must be a non-empty list"),
         ('name = "x"\nenv = "E"\nenvs = ["E"]\nalgo = "cqi"', "exactly one of env"),
-        ('name = "x"\nenv = "E"\nalgo = "cqi"\n[protocol]\ntrain_steps = 0', "protocol.train_steps = 0"),
+        ('name = "x"\nenv = "E"\nalgo = "cqi"\n[protocol]\ntrain_steps = 0', r"protocol.train_steps must be a whole"),
+        (  # sizes have maxima: a typo such as 1e15 ran for ever or allocated petabytes in a worker
+            'name = "x"\nenv = "E"\nalgo = "cqi"\n[protocol]\ntrain_steps = 1000000000000000',
+            r"protocol.train_steps must be a whole number in \[1, 1000000000\], got 1000000000000000",
+        ),
+        (
+            'name = "x"\nenv = "E"\nalgo = "cqi"\n[protocol]\neval_steps = 1000000000000000',
+            r"protocol.eval_steps must be a whole number in \[1, 10000000\]",
+        ),
+        ('name = "x"\nenv = "E"\nalgo = "cqi"\n[grid]\nalpha = ' + "[" * 5000 + "]" * 5000, "nests values deeper"),
         ('name = "x"\nenv = "E"\nalgo = "cqi"\n[protocol]\neval_epsilon = 2', "protocol.eval_epsilon = 2"),
         ('name = "x"\nenv = "E"\nalgo = "cqi"\ntrials = 0', "trials must be a whole number >= 1"),
         ('name = "x"\nenv = "E"\nalgo = "cqi"\n[grid]\nnum_splits = [2, 0]', "num_splits must be an integer"),
@@ -98,6 +107,17 @@ def test_quick_section_is_checked_only_when_used(tmp_path):
 def test_missing_file():
     with pytest.raises(ConfigError, match=r"cannot read nowhere\.toml"):
         load_experiment("nowhere.toml")
+
+
+@pytest.mark.skipif(not hasattr(os, "mkfifo"), reason="no named pipes")
+def test_a_named_pipe_as_configuration_is_refused_without_blocking(tmp_path):
+    os.mkfifo(tmp_path / "exp.toml")
+    done = subprocess.run(
+        [sys.executable, "-m", "cqi.cli", "sweep", str(tmp_path / "exp.toml"), "--db", str(tmp_path / "r.sqlite")],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 2
+    assert done.stderr == f"cqi: error: {tmp_path / 'exp.toml'} is a named pipe (FIFO), not a regular file\n"
 
 
 def test_seeds_depend_on_the_trial_not_on_order_or_experiment_name(tmp_path):

@@ -36,7 +36,6 @@ import json
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 try:
@@ -44,7 +43,9 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib  # type: ignore[no-redef]
 
+from cqi.files import UnreadableFile, read_regular
 from cqi.learners.cqi import CQIConfig
+from cqi.learners.presets import setting_problem
 from cqi.learners.pyeatt import PyeattConfig
 
 CONFIGS: dict[str, type] = {"cqi": CQIConfig, "pyeatt": PyeattConfig}
@@ -203,6 +204,15 @@ def _check_keys(source: str, where: str, table: Mapping[str, Any], allowed: set[
         )
 
 
+SETTING_OF = {
+    "train_steps": "steps", "epsilon_duration": "epsilon_duration", "eval_steps": "eval_steps",
+    "snapshot_eval_steps": "eval_steps",
+}  # fmt: skip
+"""The run setting whose bounds each whole-number protocol entry takes."""
+MAX_CONFIG_BYTES = 2**20
+"""An experiment configuration is read only up to 1 MiB."""
+
+
 def _protocol(source: str, table: Any) -> Protocol:
     if not isinstance(table, dict):
         raise _fail(source, "[protocol] must be a table")
@@ -210,10 +220,13 @@ def _protocol(source: str, table: Any) -> Protocol:
     _check_keys(source, "[protocol]", table, set(fields))
     for k, v in table.items():
         want = fields[k].type
-        ok = (
-            (want == "bool" and isinstance(v, bool))
-            or (want == "int" and isinstance(v, int) and not isinstance(v, bool) and v >= (1 if "steps" in k else 0))
-            or (want == "float" and isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1)
+        if want == "int":  # the bounds every run has (cqi.learners.presets.setting_problem)
+            problem = setting_problem(SETTING_OF[k], v)
+            if problem:
+                raise _fail(source, f"protocol.{k} {problem}")
+            continue
+        ok = (want == "bool" and isinstance(v, bool)) or (
+            want == "float" and isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1
         )
         if not ok:
             kind = {"int": "a whole number of steps", "float": "a probability in [0, 1]", "bool": "true or false"}[want]
@@ -317,13 +330,21 @@ def parse_experiment(data: Mapping[str, Any], source: str = "<config>", quick: b
 
 
 def load_experiment(path: str | os.PathLike[str], quick: bool = False) -> Experiment:
+    """The experiment of a TOML file, checked; read only if it is a regular file of at most
+    :data:`MAX_CONFIG_BYTES` (a named pipe is refused, never opened), as preset files are."""
     source = str(path)
     try:
-        text = Path(path).read_text(encoding="utf-8")
-    except OSError as e:
-        raise ConfigError(f"cannot read {source}: {e.strerror or e}") from None
+        text = read_regular(path, MAX_CONFIG_BYTES).decode("utf-8")
+    except UnreadableFile as e:
+        raise ConfigError(str(e)) from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{source} is not UTF-8 text") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{source} is not valid TOML: {e}") from None
+    except RecursionError:
+        raise ConfigError(f"{source} nests values deeper than its parser reads") from None
+    except ValueError as e:  # an integer of more digits than Python converts
+        raise ConfigError(f"{source} is not valid TOML: {str(e)[:120]}") from None
     return parse_experiment(data, source, quick)
