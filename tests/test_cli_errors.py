@@ -29,9 +29,17 @@ def files_under(folder: Path) -> set[str]:
 
 
 CASES = [
-    (["train", "--max-episode-steps", "-1"], "--max-episode-steps must be a whole number >= 0"),
-    (["train", "--steps", "0"], "--steps must be a whole number >= 1"),
-    (["train", "--eval-steps", "-5"], "--eval-steps must be a whole number >= 1"),
+    (["train", "--max-episode-steps", "-1"], "--max-episode-steps must be a whole number in [0, 1000000000] (0: the"),
+    (["train", "--steps", "0"], "--steps must be a whole number in [1, 1000000000], got 0"),
+    (["train", "--eval-steps", "-5"], "--eval-steps must be a whole number in [1, 10000000], got -5"),
+    # sizes have maxima (a typo such as 1e15 once allocated an evaluation of 7 PiB)
+    (["train", "--steps", "10000000000"], "--steps must be a whole number in [1, 1000000000], got 10000000000"),
+    (["train", "--select-steps", "10000001"], "--select-steps must be a whole number in [1, 10000000], got 10000001"),
+    (["train", "--eval-steps", "10000001"], "--eval-steps must be a whole number in [1, 10000000], got 10000001"),
+    (["train", "--restarts", "101"], "--restarts must be a whole number in [1, 100], got 101"),
+    (["train", "--distill-leaves", "5000"], "--distill-leaves must be a whole number in [0, 4096] (0: no"),
+    (["train", "--epsilon-duration", "2000000000"], "--epsilon-duration must be a whole number in [0, 1000000000]"),
+    (["train", "--algo", "pyeatt", "--max-candidates-per-feature", "100000"], "in [1, 65536], got 100000"),
     (["train", "--epsilon-start", "1.5"], "--epsilon-start must be a probability"),
     (["train", "--eval-epsilon", "-0.1"], "--eval-epsilon must be a probability"),
     (["train", "--seed", "-1"], "--seed must be a whole number >= 0"),
@@ -41,13 +49,15 @@ CASES = [
     (["train", "--history-min-size", "100"], "--history-min-size is a pyeatt setting"),
     (["train", "--algo", "pyeatt", "--min-side-size", "60", "--history-min-size", "100"], "lower --min-side-size"),
     (["train", "--out", "{file}"], "--out {file}: is a file, not a folder"),
-    (["render", "{policy}", "--max-steps", "0"], "argument --max-steps: must be >= 1, got 0"),
+    (["render", "{policy}", "--max-steps", "0"], "argument --max-steps: must be a whole number in [1, 2000], got 0"),
+    (["render", "{policy}", "--max-steps", "1000000"], "argument --max-steps: must be a whole number in [1, 2000]"),
     (["render", "{policy}", "--out", "{tmp}/missing/e.gif"], "the folder"),
     (["render", "{policy}", "--out", "{tmp}"], "is a folder; give a file name"),
     (["render", "{policy}", "--out", "{tmp}/e.mp4"], "give a file ending in .gif or .png"),
-    (["eval", "{policy}", "--steps", "0"], "argument --steps: must be >= 1"),
+    (["eval", "{policy}", "--steps", "0"], "argument --steps: must be a whole number in [1, 10000000], got 0"),
+    (["eval", "{policy}", "--steps", "1000000000000000"], "argument --steps: must be a whole number in [1, 10000000]"),
     (["eval", "{policy}", "--epsilon", "2"], "argument --epsilon: must be in [0, 1]"),
-    (["eval", "{policy}", "--max-episode-steps", "-1"], "argument --max-episode-steps: must be >= 0"),
+    (["eval", "{policy}", "--max-episode-steps", "-1"], "argument --max-episode-steps: must be a whole number in [0,"),
     (["eval", "{bare}"], "the policy does not record its environment; give --env"),
     (["eval", "{policy}", "--env", "cqi/RobotNavA-v0"], "does not match the policy's"),
     (["edit", "{policy}", "--simplify", "--out", "{tmp}"], "is a folder; give a file name"),
@@ -60,8 +70,17 @@ CASES = [
 ]
 
 
+def no_work(*args, **kwargs):
+    raise AssertionError("the command started its work: the mistake was not caught before")
+
+
 @pytest.mark.parametrize(("argv", "message"), CASES)
-def test_each_mistake_is_one_line_exit_2_and_writes_nothing(argv, message, cartpole_policy, tmp_path, capsys):
+def test_each_mistake_is_one_line_exit_2_and_writes_nothing(
+    argv, message, cartpole_policy, tmp_path, capsys, monkeypatch
+):
+    import cqi.cli.run_commands
+
+    monkeypatch.setattr(cqi.cli.run_commands, "run_procedure", no_work)  # (a missed bound fails fast)
     bare = tmp_path / "bare.json"
     data = json.loads(cartpole_policy.read_text())
     data.pop("metadata")
@@ -126,18 +145,41 @@ def test_train_logs_its_episodes_and_draws_the_learning_curve(tmp_path, capsys):
 
 
 def test_without_a_seed_a_fresh_one_is_drawn_recorded_and_repeatable(tmp_path, capsys):
+    """The drawn seed is one a person can retype (63 bits: at most 19 digits, where 128 bits of
+    entropy printed as 39), the same in the printed line, metrics.json and the policy's record,
+    and passing it back repeats the run: the same policy file, byte for byte."""
+    args = ["train", "--env", "cqi/RobotNavA-v0", "--steps", "3000", "--eval-steps", "500", "--no-pictures",
+            "--restarts", "2"]  # fmt: skip
     runs = []
     for name in ("a", "b"):
-        assert main(["train", "--env", "cqi/RobotNavA-v0", "--steps", "3000", "--eval-steps", "500", "--no-pictures",
-                     "--out", str(tmp_path / name)]) == 0  # fmt: skip
+        assert main([*args, "--out", str(tmp_path / name)]) == 0
         runs.append(json.loads((tmp_path / name / "metrics.json").read_text()))
     assert runs[0]["seed"] != runs[1]["seed"]
     seed = runs[0]["seed"]
-    assert f"--seed {seed} repeats this run" in capsys.readouterr().out
-    assert main(["train", "--env", "cqi/RobotNavA-v0", "--steps", "3000", "--eval-steps", "500", "--no-pictures",
-                 "--seed", str(seed), "--out", str(tmp_path / "c")]) == 0  # fmt: skip
-    again = (tmp_path / "c" / "policy.json").read_text()
-    assert json.loads(again)["nodes"] == json.loads((tmp_path / "a" / "policy.json").read_text())["nodes"]
+    assert 0 <= seed < 2**63 and len(str(seed)) <= 19
+    printed = capsys.readouterr().out
+    assert f"seed {seed} (drawn; --seed {seed} repeats this run)" in printed
+    first = (tmp_path / "a" / "policy.json").read_text()
+    assert json.loads(first)["metadata"]["procedure"]["seed"] == seed == runs[0]["config"]["run"]["seed"]
+    assert main([*args, "--seed", str(seed), "--out", str(tmp_path / "c")]) == 0
+    assert (tmp_path / "c" / "policy.json").read_text() == first
+
+
+def test_seeds_drawn_in_python_are_63_bit_and_repeat_the_run():
+    import gymnasium as gym
+
+    import cqi
+    from cqi.core.seeding import resolve_seed
+
+    drawn = {resolve_seed(None) for _ in range(200)}
+    assert len(drawn) == 200 and all(0 <= s < 2**63 for s in drawn)
+    assert max(drawn) >= 2**62  # the top bit is used: 63 bits, not fewer
+    env = gym.make("cqi/RobotNavA-v0")
+    agent = cqi.CQI(env.observation_space, env.action_space)
+    assert 0 <= agent.seed < 2**63
+    result = cqi.evaluate(agent.policy, env, steps=300)
+    assert 0 <= result.seed < 2**63
+    assert cqi.evaluate(agent.policy, env, steps=300, seed=result.seed) == result
 
 
 @pytest.mark.parametrize(("delay", "cold"), [(0.15, False), (0.5, False), (2.0, False), (4.0, True)])

@@ -18,9 +18,28 @@ from cqi.cli.basics import OneLineParser, UsageError, at_least, output_dir, outp
 from cqi.cli.config import TrainConfig, cli_fields, flag
 from cqi.envs.making import EnvChoice
 from cqi.learners.base import TreeLearner, learner_classes
+from cqi.learners.presets import setting_problem
 from cqi.training.records import Evaluation
 
 LEARNERS: dict[str, type[TreeLearner]] = learner_classes()
+
+
+def setting(name: str) -> Any:
+    """An argparse ``type`` for a whole-number setting under the rule presets and ``cqi train``
+    use (:func:`cqi.learners.presets.setting_problem`: "must be a whole number in [1, N]")."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = text
+        problem = setting_problem(name, value)
+        if problem:
+            raise argparse.ArgumentTypeError(problem)
+        return int(value)
+
+    parse.__name__ = name
+    return parse
 
 
 def probability(text: str) -> float:

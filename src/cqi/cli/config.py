@@ -12,10 +12,18 @@ import dataclasses
 import inspect
 import itertools
 import textwrap
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
+from cqi.learners.presets import (
+    PROBABILITY_SETTINGS,
+    RUN_PROBABILITY_SETTINGS,
+    RUN_WHOLE_SETTINGS,
+    WHOLE_SETTINGS,
+    setting_problem,
+)
 from cqi.tailor.procedure import Procedure
 
 
@@ -68,21 +76,30 @@ def flag(name: str) -> str:
 
 
 def add_arguments(
-    parser: argparse.ArgumentParser,
+    parser: Any,
     cls: type,
     *,
     defaults: bool = True,
-    skip: set[str] = frozenset(),
+    skip: Collection[str] = frozenset(),
+    only: Collection[str] | None = None,
+    default_words: Mapping[str, str] | None = None,
+    docs: Mapping[str, str] | None = None,
 ) -> None:
-    """One ``--flag`` per scalar field of ``cls``; with ``defaults=False`` unset flags are None."""
-    docs = field_docs(cls)
+    """One ``--flag`` per scalar field of ``cls`` (those in ``only``, when given, less ``skip``);
+    with ``defaults=False`` unset flags are None. The help is the field's docstring (or
+    ``docs[name]``) and ``(default: ...)``: the field's default, or ``default_words[name]`` when
+    the value comes from elsewhere (a preset)."""
+    docs = {**field_docs(cls), **(docs or {})}
     for f in cli_fields(cls):
-        if f.name in skip:
+        if f.name in skip or (only is not None and f.name not in only):
             continue
         kind = SCALARS[type_name(f)]
         default = f.default if defaults else None
-        shown = f" (default: {f.default})" if f.default not in (dataclasses.MISSING, None) else ""
-        help_text = docs.get(f.name, "") + shown
+        if default_words and f.name in default_words:
+            shown = f" (default: {default_words[f.name]})"
+        else:
+            shown = f" (default: {f.default})" if f.default not in (dataclasses.MISSING, None) else ""
+        help_text = (docs.get(f.name, "") + shown).replace("%", "%%")
         if kind is bool:
             parser.add_argument(flag(f.name), action=argparse.BooleanOptionalAction, default=default, help=help_text)
         else:
@@ -130,23 +147,15 @@ class TrainConfig(Procedure):
     """write every training episode (step, return, length, tree size) to episodes.csv, and learning_curve.png"""
 
     def __post_init__(self) -> None:
-        # Checked here, with the flags' names, before anything runs.
-        wholes = (
-            ("steps", 1), ("eval_steps", 1), ("epsilon_duration", 0), ("max_episode_steps", 0),
-            ("restarts", 1), ("select_steps", 1), ("distill_leaves", 0), ("refine_nodes", 0), ("refine_trees", 1),
-            ("refine_episodes", 1),
-        )  # fmt: skip
-        for name, low in wholes:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
-                extra = " (0: the environment's own limit)" if name == "max_episode_steps" else ""
-                raise ValueError(f"{flag(name)} must be a whole number >= {low}{extra}, got {value!r}")
-        for name in ("epsilon_start", "epsilon_end", "eval_epsilon", "select_epsilon"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and 0.0 <= value <= 1.0):
-                raise ValueError(f"{flag(name)} must be a probability in [0, 1], got {value!r}")
-        if self.seed is not None and self.seed < 0:
-            raise ValueError(f"--seed must be a whole number >= 0, got {self.seed}")
+        # Checked here, with the flags' names, before anything runs, by the rule presets and
+        # Procedure use (cqi.learners.presets.setting_problem).
+        names = (*WHOLE_SETTINGS, *RUN_WHOLE_SETTINGS, *PROBABILITY_SETTINGS, *RUN_PROBABILITY_SETTINGS)
+        for name in names:
+            problem = setting_problem(name, getattr(self, name))
+            if problem:
+                raise ValueError(f"{flag(name)} {problem}")
+        if self.seed is not None and (isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0):
+            raise ValueError(f"--seed must be a whole number >= 0, got {self.seed!r}")
         super().__post_init__()
 
     @property

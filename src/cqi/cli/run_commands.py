@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
-from pathlib import Path
+import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -22,17 +23,19 @@ from cqi.cli.common import (
     output_file,
     probability,
     progress_default,
+    setting,
     with_flags,
 )
-from cqi.cli.config import TrainConfig, add_arguments, cli_fields, flag
+from cqi.cli.config import TrainConfig, cli_fields, flag
+from cqi.cli.train_flags import add_train_arguments, description
 from cqi.core.seeding import resolve_seed
 from cqi.envs.making import EnvChoice, choose_env
 from cqi.envs.reference import ShortestPath, TowardGoal
 from cqi.envs.robotnav import RobotNavEnv
-from cqi.files import save_figure, write_text
-from cqi.learners.presets import Preset, preset_for
+from cqi.files import FileSet, save_figure, write_text
+from cqi.learners.presets import Preset, PresetEnvWarning, mismatch_words, preset_for
 from cqi.plots.curves import plot_learning_curve
-from cqi.plots.episodes import record_episode, save_frames
+from cqi.plots.episodes import PicturedEpisode, play_episode, save_frames
 from cqi.policy.io import load_policy, save_policy
 from cqi.tailor.procedure import Outcome, Procedure, run_procedure
 from cqi.training.callbacks import EpisodeLog
@@ -51,7 +54,9 @@ def train_settings(args: argparse.Namespace) -> tuple[TrainConfig, Preset, dict[
     given["seed"] = resolve_seed(given.get("seed"))  # drawn once: the derived settings' probe uses it too
     EnvChoice(env_id).make()  # (an unknown id fails here, naming --env)
     try:
-        preset = preset_for(env_id, algo, given.get("preset"))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PresetEnvWarning)  # cmd_train says it in one line
+            preset = preset_for(env_id, algo, given.get("preset"))
     except ValueError as e:
         raise UsageError(f"--preset: {e}") from None
     try:
@@ -77,6 +82,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     out = output_dir("--out", run.out)  # made once every argument is known to be good
     given = [flag(name) for name in settings_given(args)]
     print(preset.describe() + (f"; flags given: {', '.join(given)}" if given else ""))
+    if preset.env != run.env:
+        print(f"cqi train: warning: {mismatch_words(preset, run.env)}", file=sys.stderr)
     log = EpisodeLog()
     started = time.perf_counter()
     outcome = run_procedure(
@@ -95,7 +102,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         progress_bar=args.progress,
     )
     finished = time.perf_counter()
-    save_policy(policy, out / "policy.json")
     metrics = {
         **{k: finite_or_none(v) for k, v in result.to_dict().items() if k not in ("steps", "epsilon", "seed")},
         "train_steps": run.steps,
@@ -107,7 +113,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         "eval_seconds": finished - trained,
         "config": {
             "run": dataclasses.asdict(run),
-            "preset": {"name": preset.name, "source": preset.source, "note": preset.note},
+            "preset": {"name": preset.name, "source": preset.source, "env": preset.env, "note": preset.note},
             "learner": agent.get_params(),
             "env": agent.env_record,
             "cqi_version": __version__,
@@ -115,21 +121,26 @@ def cmd_train(args: argparse.Namespace) -> int:
     }
     if not run.procedure.plain:
         metrics["procedure"] = outcome.record()
-    write_text(out / "metrics.json", json.dumps(metrics, indent=1) + "\n")
-    print(policy.to_text(), end="")
-    seeded = f", seed {run.seed} (drawn; --seed {run.seed} repeats this run)" if drawn else ""
-    chosen = chosen_words(run, outcome)
-    print(
-        f"{run.algo} on {run.env}: {policy.n_nodes} nodes after {run.steps} steps{chosen} "
-        f"({trained - started:.1f} s{seeded}); evaluation at epsilon {run.eval_epsilon}: {describe(result)}"
-    )
-    written = [out / "policy.json", out / "metrics.json"]
-    if run.log_episodes:
-        written += save_learning_curve(log, out, f"{run.algo} on {run.env}")
-    if run.pictures:
-        written += save_pictures(policy, choice, out, run.seed)
-    print("wrote " + ", ".join(str(p) for p in written))
+    with FileSet(out, RUN_FILES) as files:  # the run's files replace the earlier run's together
+        save_policy(policy, files.path("policy.json"))
+        write_text(files.path("metrics.json"), json.dumps(metrics, indent=1) + "\n")
+        print(policy.to_text(), end="")
+        seeded = f", seed {run.seed} (drawn; --seed {run.seed} repeats this run)" if drawn else ""
+        chosen = chosen_words(run, outcome)
+        print(
+            f"{run.algo} on {run.env}: {policy.n_nodes} nodes after {run.steps} steps{chosen} "
+            f"({trained - started:.1f} s{seeded}); evaluation at epsilon {run.eval_epsilon}: {describe(result)}"
+        )
+        if run.log_episodes:
+            save_learning_curve(log, files, f"{run.algo} on {run.env}")
+        if run.pictures:
+            save_pictures(policy, choice, files, run.seed, run.max_episode_steps)
+    print("wrote " + ", ".join(str(out / name) for name in files.staged))
     return 0
+
+
+RUN_FILES = ("policy.json", "metrics.json", "episodes.csv", "learning_curve.png", "episode.png", "episode.gif")
+"""Every file a run folder may hold: a new run replaces them all (those it does not write are removed)."""
 
 
 def chosen_words(run: TrainConfig, outcome: Outcome) -> str:
@@ -144,30 +155,62 @@ def chosen_words(run: TrainConfig, outcome: Outcome) -> str:
     return where + ")"
 
 
-def save_learning_curve(log: EpisodeLog, out: Path, title: str) -> list[Path]:
+def save_learning_curve(log: EpisodeLog, files: FileSet, title: str) -> None:
     """episodes.csv (one row per training episode) and learning_curve.png."""
     rows = ["end_step,return,length,nodes"] + [
         f"{step},{ret!r},{length},{nodes}"
         for step, ret, length, nodes in zip(log.end_steps, log.rewards, log.lengths, log.nodes, strict=True)
     ]
-    csv = write_text(out / "episodes.csv", "\n".join(rows) + "\n")
+    write_text(files.path("episodes.csv"), "\n".join(rows) + "\n")
     figure = plot_learning_curve(
         log.end_steps, log.rewards, log.nodes, log.split_steps, title=f"Learning curve: {title}"
     )
-    return [csv, save_figure(figure, out / "learning_curve.png", dpi=110)]
+    save_figure(figure, files.path("learning_curve.png"), dpi=110)
 
 
-def save_pictures(policy: Any, choice: EnvChoice, out: Path, seed: int) -> list[Path]:
-    """episode.png and episode.gif of a greedy episode, if the environment can draw itself."""
+PICTURE_STEPS = 200
+"""Steps of the episode cqi train pictures (a GIF of a few hundred frames; a looping policy still ends)."""
+MAX_RENDER_STEPS = 2_000
+"""cqi render --max-steps at most: every frame is kept until the file is written (CartPole's 0.7 MB each)."""
+
+
+def episode_limit(choice: EnvChoice, max_episode_steps: int = 0) -> int | None:
+    """The steps after which the environment ends an episode: the one given, the recorded one,
+    else the registered one; None when it has none."""
+    if max_episode_steps or choice.max_episode_steps:
+        return max_episode_steps or choice.max_episode_steps
     try:
-        frames, reward, success = record_episode(policy, choice.id, seed=seed, **choice.kwargs)
+        return gym.spec(choice.id).max_episode_steps or None
+    except gym.error.Error:
+        return None
+
+
+def cut_words(episode: PicturedEpisode, stop: str, limit: int | None) -> str:
+    """How many steps a picture shows, and, when it stopped before the episode ended, that it
+    did and where the episode itself would end (so that "200 steps" on CartPole does not read
+    as a failure at its limit)."""
+    if episode.ended:
+        return f"{episode.steps} steps"
+    until = f"the episode limit is {limit} steps" if limit else "the environment has no episode limit"
+    return f"its first {episode.steps} steps ({stop}; {until})"
+
+
+def save_pictures(policy: Any, choice: EnvChoice, files: FileSet, seed: int, max_episode_steps: int = 0) -> None:
+    """episode.png and episode.gif of a greedy episode, if the environment can draw itself."""
+    kwargs = dict(choice.kwargs)
+    limit = episode_limit(choice, max_episode_steps)
+    if max_episode_steps or choice.max_episode_steps:
+        kwargs["max_episode_steps"] = limit
+    try:
+        episode = play_episode(policy, choice.id, seed=seed, max_steps=PICTURE_STEPS, **kwargs)
     except (gym.error.Error, ImportError, ValueError, TypeError) as e:
         print(f"no pictures: {e}")
-        return []
-    result = {True: ", reached the goal", False: ", did not reach the goal", None: ""}[success]
-    steps = len(frames) - 1
-    print(f"pictured episode (seed {seed}, no exploration): reward {reward:.0f}, {steps} steps{result}")
-    return [save_frames(frames, out / "episode.png"), save_frames(frames, out / "episode.gif")]
+        return
+    result = {True: ", reached the goal", False: ", did not reach the goal", None: ""}[episode.success]
+    shown = cut_words(episode, f"the picture stops at {PICTURE_STEPS}", limit)
+    print(f"pictured episode (seed {seed}, no exploration): reward {episode.reward:.0f}, {shown}{result}")
+    save_frames(episode.frames, files.path("episode.png"))
+    save_frames(episode.frames, files.path("episode.gif"))
 
 
 def load_any_policy(args: argparse.Namespace) -> tuple[Any, EnvChoice]:
@@ -192,14 +235,15 @@ def cmd_render(args: argparse.Namespace) -> int:
     if choice.max_episode_steps:
         kwargs["max_episode_steps"] = choice.max_episode_steps
     try:
-        frames, reward, success = record_episode(
+        episode = play_episode(
             policy, choice.id, seed=args.seed, epsilon=args.epsilon, max_steps=args.max_steps, **kwargs
         )
     except gym.error.Error as e:
         raise UsageError(f"{choice.id} cannot draw episodes ({e})") from None
-    path = save_frames(frames, out)
-    outcome = {True: ", success", False: ", no success", None: ""}[success]
-    print(f"wrote {path}: {len(frames) - 1} steps, reward {reward:.0f}{outcome}")
+    path = save_frames(episode.frames, out)
+    outcome = {True: ", success", False: ", no success", None: ""}[episode.success]
+    shown = cut_words(episode, f"--max-steps {args.max_steps}", episode_limit(choice))
+    print(f"wrote {path}: {shown}, reward {episode.reward:.0f}{outcome}")
     return 0
 
 
@@ -234,17 +278,8 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
 
 def add_commands(sub: Any) -> None:
     """Register ``train``, ``eval`` and ``render`` on the ``cqi`` command's subparsers."""
-    train = sub.add_parser(
-        "train",
-        help="train a learner, evaluate it, save the policy",
-        description="Train a learner, evaluate it, save policy.json and metrics.json.",
-    )
-    add_arguments(train, TrainConfig, defaults=False)  # (unset flags: the preset's value, else the default)
-    hyper = train.add_argument_group("learner hyperparameters (defaults: the learner's)")
-    seen: set[str] = set(f.name for f in cli_fields(TrainConfig))
-    for cls in LEARNERS.values():
-        add_arguments(hyper, cls.config_class, defaults=False, skip=seen)
-        seen |= {f.name for f in cli_fields(cls.config_class)}
+    train = sub.add_parser("train", help="train a learner, evaluate it, save the policy", description=description())
+    add_train_arguments(train)
     train.add_argument(
         "--progress",
         action=argparse.BooleanOptionalAction,
@@ -257,11 +292,11 @@ def add_commands(sub: Any) -> None:
         "eval", help="evaluate a saved or a reference policy", description="Evaluate a policy without learning."
     )
     add_policy_arguments(ev)
-    ev.add_argument("--steps", type=at_least(1), default=50_000, help="evaluation steps (default: 50000)")
+    ev.add_argument("--steps", type=setting("eval_steps"), default=50_000, help="evaluation steps (default: 50000)")
     ev.add_argument("--epsilon", type=probability, default=0.05, help="exploration rate (default: 0.05)")
     ev.add_argument(
         "--max-episode-steps",
-        type=at_least(0),
+        type=setting("max_episode_steps"),
         default=0,
         help="cut episodes after this many steps (0: the environment's own limit)",
     )
@@ -282,7 +317,11 @@ def add_commands(sub: Any) -> None:
     add_policy_arguments(render)
     render.add_argument("--epsilon", type=probability, default=0.0, help="exploration rate (default: 0)")
     render.add_argument(
-        "--max-steps", type=at_least(1), default=200, help="end the episode after this many steps (default: 200)"
+        "--max-steps",
+        type=at_least(1, MAX_RENDER_STEPS),
+        default=PICTURE_STEPS,
+        help=f"end the picture after this many steps, at most {MAX_RENDER_STEPS} (every frame is kept in memory; "
+        f"default: {PICTURE_STEPS})",
     )
     render.add_argument("--out", default="episode.gif", help="output file, .gif or .png (default: episode.gif)")
     render.set_defaults(run=cmd_render)

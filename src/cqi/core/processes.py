@@ -16,6 +16,10 @@ import threading
 from collections.abc import Callable, Iterator
 from typing import Any
 
+from cqi.interrupts import sigint_blocked, sigint_ignored
+
+__all__ = ["process_pool", "run_jobs", "sigint_blocked", "sigint_ignored", "stop_pool", "without_main", "worker_setup"]
+
 
 def worker_setup() -> None:
     """A local worker's start. SIGINT, blocked since the worker was spawned (see
@@ -29,49 +33,6 @@ def worker_setup() -> None:
     import tqdm
 
     tqdm.tqdm.set_lock(threading.RLock())
-
-
-@contextlib.contextmanager
-def sigint_blocked() -> Iterator[None]:
-    """Start processes inside this block: they begin with SIGINT blocked (a child inherits its
-    parent thread's signal mask) until :func:`worker_setup` ignores it, and a Ctrl-C here is
-    held back until the block ends, then given to the handler it was held from (Python's own
-    raises ``KeyboardInterrupt``). Held back because
-    Python runs its handler in the main thread whatever the mask (another thread takes the
-    signal): raised halfway through a start, it would close the pipe a child is reading its
-    start-up data from, and that child would print a traceback. An ignored SIGINT stays ignored.
-    A no-op without POSIX masks; outside the main thread only the mask applies."""
-    if not hasattr(signal, "pthread_sigmask"):
-        yield
-        return
-    caught: list[int] = []
-    previous = signal.getsignal(signal.SIGINT)
-    hold = threading.current_thread() is threading.main_thread() and callable(previous)  # else ignored/default
-    if hold:
-        signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
-    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-    try:
-        yield
-    finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-        if hold:
-            signal.signal(signal.SIGINT, previous)
-    if caught:
-        previous(signal.SIGINT, None)  # the handler it was held from (Python's: KeyboardInterrupt)
-
-
-@contextlib.contextmanager
-def sigint_ignored() -> Iterator[None]:
-    """This process ignores SIGINT inside the block (a second Ctrl-C while cleaning up after the
-    first one); a no-op outside the main thread."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, handler)
 
 
 def stop_pool(pool: cf.ProcessPoolExecutor) -> None:

@@ -25,9 +25,11 @@ from typing import Any
 
 from tqdm.auto import tqdm
 
-from cqi.core.processes import process_pool, sigint_blocked, stop_pool
+from cqi.core.processes import process_pool, sigint_blocked, sigint_ignored, stop_pool
 from cqi.experiments.config import Experiment, Trial
 from cqi.experiments.store import ResultsStore, StoreError, check_store_path
+
+__all__ = ["sigint_blocked", "sigint_ignored"]  # (kept here too: where the pools use them)
 
 
 def run_trial_safely(spec: dict[str, Any]) -> dict[str, Any]:
@@ -185,6 +187,7 @@ def open_store(db: str | os.PathLike[str], flag: str = "--db") -> ResultsStore:
         store = ResultsStore(db)
     except StoreError as e:
         raise StoreError(f"{flag} {e}") from None
+    store.label = f"{flag} {db}"
     try:
         store.lock()
     except StoreError as e:
