@@ -20,6 +20,7 @@ from cqi.files import write_text
 from cqi.policy.io import load_policy, save_policy
 from cqi.tailor.distill import WEIGHTS, distill
 from cqi.tailor.refine import MOVES, refine, refine_restarts
+from cqi.tailor.teachers import named_teacher
 from cqi.training.judge import JUDGE_CAP, time_limit_of
 from cqi.training.loop import check_env
 
@@ -224,4 +225,8 @@ def load_teacher(args: argparse.Namespace) -> tuple[Any, EnvChoice]:
             env.close()
     if args.teacher_algo:
         raise UsageError("--teacher-algo goes with a model file (--teacher MODEL.zip)")
-    return name, choice  # a name: cqi.distill resolves it (MODULE:ATTR or a named teacher)
+    env = choice.make()
+    try:  # resolved (imported) before anything is written
+        return named_teacher(name, env, search_here=True), choice
+    finally:
+        env.close()

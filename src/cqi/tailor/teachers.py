@@ -18,6 +18,7 @@ environment's action space, and turns a teacher's own error into one clear ``Val
 from __future__ import annotations
 
 import importlib
+import os
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -209,13 +210,16 @@ def tree_teacher(policy: TreePolicy, env: gym.Env, action_set: ActionSet | None 
                    batch_act=batch, q_values=q if same else None, batch_q=True, action_set=action_set)  # fmt: skip
 
 
-def named_teacher(name: str, env: gym.Env) -> Any:
-    """The teacher a name gives (see the module docstring)."""
+def named_teacher(name: str, env: gym.Env, *, search_here: bool = False) -> Any:
+    """The teacher a name gives (see the module docstring). ``search_here``: look for MODULE in the
+    current folder first, as ``python -m`` does (what a command-line user expects)."""
     if name == "gymnasium:lunar_lander.heuristic":
         return lunar_lander_heuristic(env)
     module_name, colon, attribute = name.partition(":")
     if not colon or not module_name or not attribute:
         raise ValueError(f"a teacher's name is MODULE:ATTR or one of {', '.join(NAMED)}; got {name!r}")
+    if search_here and os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())
     try:
         found: Any = importlib.import_module(module_name)
     except ImportError as e:
