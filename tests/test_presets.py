@@ -59,7 +59,9 @@ def test_derived_rules_by_hand():
     assert p.params["split_threshold_max"] == pytest.approx(THRESHOLD_SHARE * 100)
     assert p.params["split_cost"] == pytest.approx(COST_SHARE * 100)
     assert p.params["candidates"] == "data"
-    assert p.train_steps == 1_000_000 and p.procedure["select_steps"] == 10_000
+    # every step in Python: max(300_000, 300 H) steps, judged on max(10_000, 20 H), a short refinement
+    assert p.train_steps == 300_000 and p.procedure["select_steps"] == 10_000
+    assert p.procedure["refine_nodes"] == 15 and p.procedure["refine_trees"] == 300
     assert p.source == DERIVED and "horizon 50" in p.note
     # without a time limit the horizon is the random episodes' mean length (40, every one)
     q = derived_preset("test/SteadyUnlimited-v0", seed=0)
@@ -106,7 +108,7 @@ def test_every_shipped_preset_is_valid():
 
 def test_preset_names_and_errors():
     assert preset_for("CartPole-v1", name=NONE).params == {}
-    assert preset_for("MountainCar-v0").source == DERIVED  # no preset: derived
+    assert preset_for("test/Steady-v0").source == DERIVED  # no preset: derived
     with pytest.raises(ValueError, match="no preset 'nope'; the shipped ones are"):
         preset_for("CartPole-v1", name="nope")
     with pytest.raises(ValueError, match="is for cqi, not pyeatt"):
@@ -326,7 +328,7 @@ def test_a_preset_made_for_another_environment_is_said_in_one_line(tmp_path, cap
         "were chosen there and may not fit CartPole-v1 (its own preset: leave --preset out)\n"
     )
     assert out.startswith("preset 'cqi/RobotNavA-v0' (presets.toml")
-    assert main(["train", "--env", "MountainCar-v0", "--preset", "CartPole-v1", *args,
+    assert main(["train", "--env", "test/Steady-v0", "--preset", "CartPole-v1", *args,
                  "--out", str(tmp_path / "m")]) == 0  # fmt: skip
     assert "(settings derived from it: --preset derived)" in capsys.readouterr().err
     assert main(["train", "--env", "CartPole-v1", *args, "--out", str(tmp_path / "own")]) == 0
