@@ -135,6 +135,10 @@ LEFT0 = INT_HEADER + 1023  # children_left[0] with max_nodes 1023
             edit_array("fb", lambda a: np.where(np.arange(len(a)) == 32 + 2 * 1023, np.inf, a)),
             "Q values must be finite",
         ),
+        (  # finite but beyond what a learner keeps: the next target would overflow
+            edit_array("fb", lambda a: np.where(np.arange(len(a)) == 32 + 2 * 1023, 1e308, a)),
+            "Q values must lie within",
+        ),
         (edit_array("fb", lambda a: a.astype(np.float32)), "fb.npy must be float64"),
         (
             edit_array("ib", lambda a: a[:-1]),

@@ -421,6 +421,11 @@ class TreeLearner:
             return ValueError(f"action {action!r} is not in [0, {self.n_actions})")
         if status == BAD_REWARD:
             return ValueError(f"reward {reward!r} is not finite; check the environment")
+        if status == BAD_TARGET and reward is None:  # a compiled loop: the reward is the environment's
+            return ValueError(
+                f"a learning target left +-{MAX_VALUE:g}, the range Q values are kept in (nothing was updated); "
+                "rescale the environment's rewards"
+            )
         if status == BAD_TARGET:
             return ValueError(
                 f"reward {reward!r} makes a learning target beyond +-{MAX_VALUE:g}, the range Q values are kept in "

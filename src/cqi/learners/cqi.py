@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 
 from cqi.core.checks import SettingError, check_int, check_real
-from cqi.core.tree import F_ALPHA, F_GAMMA, F_Q_INIT, allocate, header, leaves_in, tree_views
+from cqi.core.tree import F_ALPHA, F_GAMMA, F_Q_INIT, MAX_VALUE, allocate, header, leaves_in, tree_views
 from cqi.errors import PolicyFormatError
 from cqi.learners.base import ActionOptions, TreeLearner, check_buffer_size, root_box
 from cqi.rules.cqi import (
@@ -264,6 +264,8 @@ class CQI(TreeLearner):
         )
         if np.any(values == -np.inf) or not np.isfinite(q).all() or not np.isfinite(best).all():
             raise fail("learner state: candidate values must be finite or +inf (none), their Q values finite")
+        if np.abs(q).max(initial=0.0) > MAX_VALUE:
+            raise fail(f"learner state: candidate Q values must lie within +-{MAX_VALUE:g}")
         if np.any((visits < 0) | (visits > 1)) or not np.array_equal(best, q.max(axis=3)):
             raise fail("learner state: candidate visit frequencies must lie in [0, 1] and side maxima match their Q")
         if np.isnan(cand.warm_low).any() or np.isnan(cand.warm_high).any():

@@ -67,6 +67,7 @@ from cqi.core.tree import (
     I_NEXT_LEAF,
     I_STEPS,
     INT_HEADER,
+    MAX_VALUE,
     TREE,
     header,
     leaves_in,
@@ -519,6 +520,8 @@ def check_state(fresh: TreeLearner, fb: np.ndarray, ib: np.ndarray) -> None:
         raise _fail("visit frequencies must lie in [0, 1]")
     if not (np.isfinite(t.threshold[:n]).all() and np.isfinite(t.q[:n]).all()):
         raise _fail("thresholds and Q values must be finite")
+    if np.abs(t.q[:n]).max(initial=0.0) > MAX_VALUE:
+        raise _fail(f"Q values must lie within +-{MAX_VALUE:g}, the range a learner keeps them in")
     if np.isnan(t.box_low[:n]).any() or np.isnan(t.box_high[:n]).any():
         raise _fail("node boxes must not hold NaN")
     fresh.check_learner_state(fb, ib, n)
