@@ -14,6 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import cqi
+from budget import examples
 from cqi.core.tree import I_LAST_LEAF, I_N_NODES, INT_HEADER
 from mdps import Corridor
 
@@ -184,7 +185,7 @@ def test_not_a_zip(tmp_path):
         cqi.load_learner(path)
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(60), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.data())
 def test_random_corruption_only_ever_raises_policy_format_error(saved, tmp_path, data):
     raw = bytearray(saved.read_bytes())
@@ -200,7 +201,7 @@ def test_random_corruption_only_ever_raises_policy_format_error(saved, tmp_path,
     agent.learn(gym.make("cqi/RobotNavA-v0"), 2_000)  # what loads is sound enough to train on
 
 
-@settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=examples(80), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.data())
 def test_hostile_state_values_are_refused_or_safe(saved, tmp_path, data):
     """Valid archives with mutated buffer entries (what CRC checks cannot catch): the loader

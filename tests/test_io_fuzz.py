@@ -16,6 +16,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from budget import examples
 from cqi import PolicyFormatError, TreePolicy, load_policy, save_policy
 from cqi.policy.format import node_by_node_arrays, well_formed_arrays
 from cqi.policy.io import parse_json
@@ -25,7 +26,7 @@ policy_from_dict = TreePolicy.from_dict
 
 pytestmark = pytest.mark.core
 
-FUZZ = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FUZZ = settings(max_examples=examples(120), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 HUGE_INT = 10**5000  # more digits than Python converts to text by default
 
 # Built by a function so that hypothesis never needs to print a number it cannot convert to text.

@@ -36,8 +36,13 @@ def test_plain_python_gives_bit_identical_training():
 def test_core_tests_pass_without_jit():
     if os.environ.get("NUMBA_DISABLE_JIT") == "1":
         return  # already the plain-Python run
+    # Two core tests are volume, not kernels: a 100,000-step keep-best run (its kernels are the
+    # training loop's, run here by the other tests) and a timing of the loader against the parser.
+    volume = ["test_distill.py::test_keep_best_as_a_callback_returns_a_tree_seen_in_training",
+              "test_io_fuzz.py::test_checking_a_100000_deep_chain_costs_less_than_parsing_it"]  # fmt: skip
+    deselect = [arg for name in volume for arg in ("--deselect", str(HERE / name))]
     done = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-m", "core", "-p", "no:cacheprovider", str(HERE)],
+        [sys.executable, "-m", "pytest", "-q", "-m", "core", "-p", "no:cacheprovider", *deselect, str(HERE)],
         env=no_jit_env(),
         capture_output=True,
         text=True,

@@ -320,6 +320,7 @@ def test_a_preset_made_for_another_environment_is_said_in_one_line(tmp_path, cap
     """Warned, not refused: the settings of one task are a fair experiment on another (the README
     runs the paper's RobotNav settings on CartPole), and what cannot apply the learner refuses."""
     args = ["--steps", "2000", "--eval-steps", "500", "--seed", "0", "--no-pictures", "--no-log-episodes"]
+    args += ["--select-steps", "500", "--refine-nodes", "0"]  # the warnings, not the procedure's work
     assert main(["train", "--env", "CartPole-v1", "--preset", "cqi/RobotNavA-v0", *args,
                  "--out", str(tmp_path / "r")]) == 0  # fmt: skip
     out, err = capsys.readouterr()
