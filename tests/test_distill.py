@@ -11,7 +11,9 @@ import pytest
 import cqi
 from cqi.tailor.distill import distill, q_gap
 from cqi.tailor.fit import best_split, fit_tree
+from cqi.training.fused import fused_chain
 from cqi.training.keep_best import KeepBest
+from trees import random_tree
 
 pytestmark = pytest.mark.core
 
@@ -129,3 +131,42 @@ def test_keep_best_as_a_callback_returns_a_tree_seen_in_training():
     best = max(judge.history, key=lambda h: (h[1], -h[2]))
     assert judge.best_reward == best[1] and judge.best_policy.n_nodes == best[2]
     assert judge.judge(judge.best_policy) == judge.best_reward
+
+
+class Hidden(gym.Wrapper):
+    """A wrapper the engine does not know: the rollout runs step by step in Python."""
+
+
+@pytest.mark.parametrize(
+    ("env_id", "kwargs"),
+    [
+        ("CartPole-v1", {}),
+        ("Acrobot-v1", {}),  # resets in Python
+        ("cqi/RobotNavA-v0", {}),
+        ("Pendulum-v1", dict(action_bins=3)),  # a Box action space: the leaves' action set
+    ],
+)
+def test_compiled_rollouts_visit_exactly_the_states_of_the_python_loop(env_id, kwargs):
+    from cqi.tailor.distill import rollout_states
+    from cqi.tailor.teachers import tree_teacher
+
+    env = gym.make(env_id)
+    if kwargs:  # a learnt tree over the action set
+        agent = cqi.CQI(env.observation_space, env.action_space, seed=2, split_threshold_max=0.5, **kwargs)
+        policy = agent.learn(env, 3_000).policy
+    else:
+        draws = np.random.default_rng(3)
+        policy = random_tree(env_id, lambda low, high: int(draws.integers(low, high + 1)))
+        while policy.n_nodes < 5:
+            policy = random_tree(env_id, lambda low, high: int(draws.integers(low, high + 1)))
+    assert policy.n_nodes > 1
+    env.reset(seed=0)  # (a chain is found on a reset environment)
+    assert fused_chain(env, policy.action_set) is not None and fused_chain(Hidden(env), policy.action_set) is None
+    for rollout_policy in (policy, tree_teacher(policy, env, policy.action_set)):
+        runs = []
+        for wrapped in (gym.make(env_id), Hidden(gym.make(env_id))):
+            rng = np.random.default_rng(7)
+            runs.append(rollout_states(rollout_policy, wrapped, 700, 0.3, rng, policy.action_set))
+            runs.append(rng.random())  # the generator left in the same place
+        assert np.array_equal(runs[0], runs[2]) and runs[1] == runs[3]
+        assert len(np.unique(runs[0][:, 0])) > 50  # several episodes, not one state

@@ -34,7 +34,7 @@ from cqi.tailor.fit import fit_tree
 from cqi.tailor.refine import refine
 from cqi.tailor.teachers import Teacher, as_teacher
 from cqi.training.evaluation import evaluate
-from cqi.training.fused import fused_chain
+from cqi.training.fused import fused_chain, fused_rollout
 from cqi.training.judge import JUDGE_CAP, time_limit_of
 from cqi.training.loop import check_env, env_record
 from cqi.version import __version__
@@ -69,8 +69,13 @@ def rollout_states(
     random action: one of ``action_set``'s in a Box action space)."""
     obs, _ = env.reset(seed=int(rng.integers(0, 2**31 - 1)))
     n_actions = int(env.action_space.n) if action_set is None else action_set.n
-    states = np.empty((steps, np.asarray(obs).shape[0]))
     us = rng.random(steps)
+    tree = policy if isinstance(policy, TreePolicy) else getattr(policy, "tree", None)
+    if tree is not None and tree.action_set == action_set and tree.n_actions == n_actions:
+        chain = fused_chain(env, action_set)
+        if chain is not None:  # the same states, compiled
+            return fused_rollout(tree, chain, np.asarray(obs), us, epsilon)
+    states = np.empty((steps, np.asarray(obs).shape[0]))
     for i in range(steps):
         states[i] = obs
         u = us[i]

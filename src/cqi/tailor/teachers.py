@@ -69,6 +69,7 @@ class Teacher:
         self.space = space
         self.action_set = action_set if isinstance(space, gym.spaces.Box) else None
         self.n_actions = int(space.n) if self.action_set is None else self.action_set.n
+        self.tree: TreePolicy | None = None  # the tree behind a tree's teacher (tree_teacher)
 
     @property
     def has_q_values(self) -> bool:
@@ -206,8 +207,10 @@ def tree_teacher(policy: TreePolicy, env: gym.Env, action_set: ActionSet | None 
         return policy.predict(np.asarray(X, dtype=np.float64))[0]
 
     same = action_set is None or action_set == policy.action_set
-    return Teacher(lambda x: policy.predict(np.asarray(x, dtype=np.float64))[0], env, "TreePolicy",
-                   batch_act=batch, q_values=q if same else None, batch_q=True, action_set=action_set)  # fmt: skip
+    teacher = Teacher(lambda x: policy.predict(np.asarray(x, dtype=np.float64))[0], env, "TreePolicy",
+                      batch_act=batch, q_values=q if same else None, batch_q=True, action_set=action_set)  # fmt: skip
+    teacher.tree = policy  # its rollouts may run compiled
+    return teacher
 
 
 def named_teacher(name: str, env: gym.Env, *, search_here: bool = False) -> Any:

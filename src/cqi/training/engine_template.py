@@ -135,6 +135,28 @@ def evaluate_chunk(
     return us.shape[0]
 
 
+def rollout_chunk(
+    params, state, rng,
+    feature, threshold, children_left, children_right, action, n_actions,
+    obs, epsilon, us, begin, loop_i, out_obs,
+):  # fmt: skip
+    """Steps ``begin..`` of a rollout, each state written into ``out_obs`` before the step, as
+    distillation's generic rollout does them (the evaluation's steps, recording states instead of
+    rewards); returns the next step, as ``evaluate_chunk`` does."""
+    max_steps = loop_i[L_MAX_STEPS]
+    for i in range(begin, us.shape[0]):
+        out_obs[i, :] = obs
+        a = policy_act(feature, threshold, children_left, children_right, action, n_actions, obs, epsilon, us[i])
+        _, outcome = env_step(state, params, a, obs)
+        loop_i[L_ELAPSED] += 1
+        if outcome != RUNNING or (max_steps > 0 and loop_i[L_ELAPSED] >= max_steps):
+            loop_i[L_ELAPSED] = 0
+            if loop_i[L_PYTHON_RESET]:
+                return i + 1
+            env_reset(state, params, rng, obs)
+    return us.shape[0]
+
+
 def random_chunk(params, state, rng, obs, n_actions, us, loop_f, loop_i, ep_rewards):  # type: ignore[no-untyped-def]
     """The environment alone under uniformly random actions (one uniform per step), with the
     training loop's episode bookkeeping: what the engine's own overhead is measured against."""

@@ -41,6 +41,7 @@ from cqi.training import engine_template
 LOOPS = {  # each loop of the template, and how it is compiled
     "train_chunk": "@njit(cache=True)",
     "evaluate_chunk": "@njit(cache=True)",
+    "rollout_chunk": "@njit(cache=True)",
     "random_chunk": "@njit(cache=True)",
     "judge_episodes": "@njit(cache=True, parallel=True)",
     "trace_episodes": "@njit(cache=True)",

@@ -169,6 +169,26 @@ def fused_training_loop(agent: TreeLearner, env: gym.Env, obs: np.ndarray, stop_
     return None if chain is None else FusedLoop(agent, chain, obs, stop_on_split)
 
 
+def fused_rollout(policy: TreePolicy, chain: Chain, obs: np.ndarray, us: np.ndarray, epsilon: float) -> np.ndarray:
+    """The states ``policy`` visits in ``len(us)`` steps from the state the environment of
+    ``chain`` was just reset to, acting epsilon-greedily from one uniform per step: exactly the
+    states of distillation's generic rollout, in compiled code."""
+    dyn = chain.dynamics
+    obs = np.array(obs, dtype=np.float64)
+    out = np.empty((len(us), obs.shape[0]))
+    loop_i = chain.loop_ints(0, False)
+    arrays = (policy.feature, policy.threshold, policy.children_left, policy.children_right, policy.action)
+    i = 0
+    while i < len(us):
+        i = chain.engine.rollout_chunk(
+            dyn.params, dyn.state, chain.base.np_random, *arrays, policy.n_actions, obs, epsilon, us, i, loop_i, out
+        )  # fmt: skip
+        if i < len(us) or (loop_i[L_PYTHON_RESET] and loop_i[L_ELAPSED] == 0):
+            chain.reset_in_python(obs)
+    chain.write_back(int(loop_i[L_ELAPSED]))
+    return out
+
+
 def fused_evaluation(
     policy: TreePolicy,
     chain: Chain,
