@@ -7,9 +7,10 @@ bookkeeping) and fused CQI training; then the ratios the compiled-environments i
 targets for. Medians over ``--repeats``, the variants measured alternately. Optionally CQI at a
 larger tree (``--big-tree``), grown first and then timed.
 
-For the environments with a ``Box`` action space, which the engine does not run yet
-(``--continuous``): the raw compiled twin step (random actions from a table, in a small compiled
-loop that resets at each episode's end) against Gymnasium's own ``env.step``.
+The environments with a ``Box`` action space train with 5 action values per dimension (no fused
+random-policy column: that loop draws action indices of a Discrete space); ``--continuous`` times
+their raw compiled twin step alone (random actions from a table, in a small compiled loop that
+resets at each episode's end) against Gymnasium's own ``env.step``.
 
     python benchmarks/compiled_envs.py [--repeats 5] [--markdown] [--continuous]
 """
@@ -38,6 +39,10 @@ ENVS = {  # id: (CQI settings, fused steps, generic steps)
     "CartPole-v1": (dict(gamma=0.99, alpha=0.05, split_threshold_max=1.0), 2_000_000, 100_000),
     "MountainCar-v0": (dict(gamma=0.99, alpha=0.05, split_threshold_max=1.0), 2_000_000, 100_000),
     "Acrobot-v1": (dict(gamma=0.99, alpha=0.05, split_threshold_max=1.0), 500_000, 20_000),
+    # Box action spaces: the leaves choose among 5 values (no fused random-policy column for them)
+    "Pendulum-v1": (dict(gamma=0.99, alpha=0.05, split_threshold_max=1.0, action_bins=5), 2_000_000, 100_000),
+    "MountainCarContinuous-v0": (dict(gamma=0.99, alpha=0.05, split_threshold_max=0.05, action_bins=5), 2_000_000,
+                                 100_000),
 }  # fmt: skip
 
 
@@ -51,7 +56,11 @@ def per_step(run, steps: int) -> float:
 def bare(env_id: str, steps: int) -> None:
     env = gym.make(env_id)
     env.reset(seed=0)
-    actions = np.random.default_rng(0).integers(0, env.action_space.n, steps).tolist()
+    space, rng = env.action_space, np.random.default_rng(0)
+    if isinstance(space, gym.spaces.Box):
+        actions = list(rng.uniform(space.low, space.high, (steps, *space.shape)).astype(space.dtype))
+    else:
+        actions = rng.integers(0, space.n, steps).tolist()
     for a in actions:
         _, _, terminated, truncated, _ = env.step(a)
         if terminated or truncated:
@@ -157,6 +166,8 @@ def main() -> None:
             "random": lambda n, e=env_id: fused_random_run(gym.make(e), n, 0),
             "fused": lambda n, e=env_id, s=settings, out=nodes: cqi_fused(e, s, n, out),
         }
+        if "action_bins" in settings:
+            del runs["random"]
         sizes = {"bare": generic_steps, "generic": generic_steps, "random": fused_steps, "fused": fused_steps}
         for name, run in runs.items():  # compile and warm the caches
             run(min(20_000, sizes[name]))
@@ -174,12 +185,20 @@ def main() -> None:
         print_markdown(rows)
 
 
+def ns(r: dict, key: str) -> str:
+    return f"{r[key] * 1e9:.0f} ns" if key in r else "-"
+
+
+def over_random(r: dict, key: str) -> str:
+    return f"{r[key] / r['random']:.2f}x" if "random" in r else "-"
+
+
 def print_row(r: dict) -> None:
-    extra = f", at {r['big_nodes']} nodes {r['big'] * 1e9:.0f} ns ({r['big'] / r['random']:.1f}x)" if "big" in r else ""
+    extra = f", at {r['big_nodes']} nodes {ns(r, 'big')} ({over_random(r, 'big')})" if "big" in r else ""
     print(
         f"{r['env']}: bare {r['bare'] * 1e6:.2f} us, generic CQI {r['generic'] * 1e6:.2f} us, fused random "
-        f"{r['random'] * 1e9:.0f} ns, fused CQI {r['fused'] * 1e9:.0f} ns = {1 / r['fused'] / 1e6:.2f} M steps/s "
-        f"({r['nodes']:.0f} nodes); fused/random {r['fused'] / r['random']:.2f}x, generic/fused "
+        f"{ns(r, 'random')}, fused CQI {ns(r, 'fused')} = {1 / r['fused'] / 1e6:.2f} M steps/s "
+        f"({r['nodes']:.0f} nodes); fused/random {over_random(r, 'fused')}, generic/fused "
         f"{r['generic'] / r['fused']:.0f}x{extra}"
     )
 
@@ -193,12 +212,12 @@ def print_markdown(rows: list[dict]) -> None:
     print("|---|---|---|---|---|---|---|---|" + ("---|" if big else ""))
     for r in rows:
         line = (
-            f"| `{r['env']}` | {r['bare'] * 1e6:.2f} us | {r['generic'] * 1e6:.2f} us | {r['random'] * 1e9:.0f} ns | "
-            f"{r['fused'] * 1e9:.0f} ns ({r['nodes']:.0f} nodes) | {1 / r['fused'] / 1e6:.2f} M | "
-            f"{r['fused'] / r['random']:.2f}x | {r['generic'] / r['fused']:.0f}x |"
+            f"| `{r['env']}` | {r['bare'] * 1e6:.2f} us | {r['generic'] * 1e6:.2f} us | {ns(r, 'random')} | "
+            f"{ns(r, 'fused')} ({r['nodes']:.0f} nodes) | {1 / r['fused'] / 1e6:.2f} M | "
+            f"{over_random(r, 'fused')} | {r['generic'] / r['fused']:.0f}x |"
         )
         if big:
-            line += f" {r['big'] * 1e9:.0f} ns at {r['big_nodes']} nodes ({r['big'] / r['random']:.1f}x random) |"
+            line += f" {ns(r, 'big')} at {r['big_nodes']} nodes ({over_random(r, 'big')} random) |"
         print(line)
 
 
