@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 HERE = Path(__file__).parent
 
 TRAIN = """
@@ -33,16 +35,35 @@ def test_plain_python_gives_bit_identical_training():
     assert len(plain.stdout.splitlines()) == 2 and all(int(line.split()[0]) > 1 for line in plain.stdout.splitlines())
 
 
-def test_core_tests_pass_without_jit():
+# The core tests, in shards of about equal plain-Python time, so that a parallel run (pytest -n)
+# spreads them over its workers.
+SHARDS = (
+    ("test_checkpoints.py", "test_api.py", "test_layout.py"),
+    ("test_cqi_learning.py", "test_cqi_options.py", "test_pyeatt.py"),
+    ("test_distill.py", "test_defects.py", "test_export.py", "test_io_fuzz.py", "test_robotnav.py",
+     "test_cqi_rules.py"),
+)  # fmt: skip
+
+
+def test_the_shards_hold_every_core_test_file():
+    marked = {
+        p.name for p in HERE.glob("test_*.py") if "pytest.mark.core" in p.read_text() and p.name != "test_nojit.py"
+    }
+    assert marked == {name for shard in SHARDS for name in shard}
+
+
+@pytest.mark.parametrize("shard", SHARDS, ids=lambda shard: shard[0])
+def test_core_tests_pass_without_jit(shard):
     if os.environ.get("NUMBA_DISABLE_JIT") == "1":
         return  # already the plain-Python run
     # Two core tests are volume, not kernels: a 100,000-step keep-best run (its kernels are the
     # training loop's, run here by the other tests) and a timing of the loader against the parser.
     volume = ["test_distill.py::test_keep_best_as_a_callback_returns_a_tree_seen_in_training",
               "test_io_fuzz.py::test_checking_a_100000_deep_chain_costs_less_than_parsing_it"]  # fmt: skip
-    deselect = [arg for name in volume for arg in ("--deselect", str(HERE / name))]
+    deselect = [arg for name in volume if name.split("::")[0] in shard for arg in ("--deselect", str(HERE / name))]
+    files = [str(HERE / name) for name in shard]
     done = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-m", "core", "-p", "no:cacheprovider", *deselect, str(HERE)],
+        [sys.executable, "-m", "pytest", "-q", "-m", "core", "-p", "no:cacheprovider", *deselect, *files],
         env=no_jit_env(),
         capture_output=True,
         text=True,
