@@ -59,9 +59,12 @@ def test_derived_rules_by_hand():
     assert p.params["split_threshold_max"] == pytest.approx(THRESHOLD_SHARE * 100)
     assert p.params["split_cost"] == pytest.approx(COST_SHARE * 100)
     assert p.params["candidates"] == "data"
-    # every step in Python: max(300_000, 300 H) steps, judged on max(10_000, 20 H), a short refinement
+    # every step in Python: max(300_000, 300 H) steps, judged on max(10_000, 20 H), no refinement
     assert p.train_steps == 300_000 and p.procedure["select_steps"] == 10_000
-    assert p.procedure["refine_nodes"] == 15 and p.procedure["refine_trees"] == 300
+    assert "refine_nodes" not in p.procedure
+    # compiled dynamics: 1M steps, judged on max(10_000, 100 H), refined within 15 nodes
+    c = derived_preset("CartPole-v1", seed=0)
+    assert c.train_steps == 1_000_000 and c.procedure["select_steps"] == 50_000 and c.procedure["refine_nodes"] == 15
     assert p.source == DERIVED and "horizon 50" in p.note
     # without a time limit the horizon is the random episodes' mean length (40, every one)
     q = derived_preset("test/SteadyUnlimited-v0", seed=0)

@@ -25,13 +25,14 @@ rules stated below, instead of the paper's RobotNav constants:
 * **candidates from the data** (a memory of 128 states per leaf) and at most 63 nodes;
 * training four times from different seeds (restarts), exploration decaying over the first 10 %
   of each, the best tree seen kept (judged greedily after every chunk of 32,768 steps on
-  separate episodes), then refined by return within 15 nodes (:mod:`cqi.tailor.refine`). On an
-  environment with compiled dynamics: ``max(1_000_000, 1_000 * H)`` steps each, judged on
-  ``max(10_000, 100 * H)`` steps (about 100 episodes: fewer picked a worse tree in measurements
-  on CartPole and Acrobot, docs/control_suite), refined for up to 20,000 trees on 200 episodes.
-  On any other (every step in Python): ``max(300_000, 300 * H)`` steps each, the restarts in
-  parallel, judged on ``max(10_000, 20 * H)`` steps, refined for up to 300 trees on 30 episodes
-  (in a 200-step environment the best trees of 1M steps were mostly there by 300,000).
+  separate episodes). On an environment with compiled dynamics: ``max(1_000_000, 1_000 * H)``
+  steps each, judged on ``max(10_000, 100 * H)`` steps (about 100 episodes: fewer picked a worse
+  tree in measurements on CartPole and Acrobot, docs/control_suite), then refined by return
+  within 15 nodes (:mod:`cqi.tailor.refine`) for up to 20,000 trees on 200 episodes. On any other
+  (every step in Python): ``max(300_000, 300 * H)`` steps each, the restarts in parallel, judged
+  on ``max(10_000, 20 * H)`` steps, and no refinement (in a 200-step environment the best trees
+  of 1M steps were mostly there by 300,000; a refinement within 15 nodes of 300 trees on 30
+  Python episodes lost return there, benchmarks/python_env.py).
   Both within the bounds every run has (:data:`MAX_STEPS`, :data:`MAX_EVAL_STEPS`).
 
 Every size a preset, a flag or ``cqi.train(...)`` sets is bounded, by one rule
@@ -408,10 +409,7 @@ def derived_preset(env_id: str, algo: str = "cqi", *, seed: int = 0, env_kwargs:
     else:  # every step is Python's: fewer steps (the restarts train in parallel), a short refinement
         steps = min(max(300_000, 300 * h), MAX_STEPS)
         judged = min(max(10_000, 20 * h), MAX_EVAL_STEPS)
-        procedure = dict(
-            restarts=4, keep_best=True, select_steps=judged, refine_nodes=REFINE_NODES, refine_trees=300,
-            refine_episodes=30,
-        )  # fmt: skip
+        procedure = dict(restarts=4, keep_best=True, select_steps=judged)
     schedule = {"epsilon_start": 1.0, "epsilon_end": 0.05, "epsilon_fraction": 0.1}
     if algo == "cqi":
         params: dict[str, Any] = dict(
