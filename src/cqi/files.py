@@ -102,12 +102,24 @@ def file_kind(mode: int) -> str:
     return next((name for test, name in _KINDS if test(mode)), "not a regular file")
 
 
-def read_regular(path: str | os.PathLike[str], max_bytes: int, what: str = "") -> bytes:
-    """The bytes of ``path`` if it is a regular file (symbolic links followed) of at most
-    ``max_bytes`` bytes; :class:`UnreadableFile` otherwise, naming it as ``what`` says ("the
-    preset file x.toml is a named pipe (FIFO), not a regular file"). A pipe, device or folder is
-    never opened for reading, and a file that grows while it is read is cut at ``max_bytes + 1``
-    bytes and refused."""
+class FileTooLarge(UnreadableFile):
+    """A file :func:`open_regular` or :func:`read_regular` refuses for its size (``size`` bytes,
+    or at least that many)."""
+
+    def __init__(self, name: str, size: int, max_bytes: int) -> None:
+        super().__init__(f"{name} holds more than {max_bytes} bytes")
+        self.size = size
+
+
+def open_regular(path: str | os.PathLike[str], max_bytes: int, what: str = "") -> IO[bytes]:
+    """``path`` opened for reading in binary if it is a regular file (symbolic links followed) of
+    at most ``max_bytes`` bytes; :class:`UnreadableFile` otherwise, naming it as ``what`` says
+    ("the preset file x.toml is a named pipe (FIFO), not a regular file").
+
+    The type is checked with ``stat`` before opening, so that no device or pipe is ever opened,
+    and again with ``fstat`` on the descriptor, which is opened with ``O_NONBLOCK`` (a pipe put in
+    place between the two checks cannot block the open either). The size is the size at opening
+    time: readers must still cap what they read."""
     name = f"{what} {os.fspath(path)}".lstrip()
     try:
         info = os.stat(path)
@@ -115,25 +127,37 @@ def read_regular(path: str | os.PathLike[str], max_bytes: int, what: str = "") -
         raise UnreadableFile(f"cannot read {name}: {getattr(e, 'strerror', None) or e}") from None
     if not stat.S_ISREG(info.st_mode):
         raise UnreadableFile(f"{name} is {file_kind(info.st_mode)}, not a regular file")
-    too_big = f"{name} holds more than {max_bytes} bytes"
     if info.st_size > max_bytes:
-        raise UnreadableFile(too_big)
+        raise FileTooLarge(name, info.st_size, max_bytes)
     nonblocking = getattr(os, "O_NONBLOCK", 0)
     flags = os.O_RDONLY | nonblocking | getattr(os, "O_BINARY", 0) | getattr(os, "O_NOCTTY", 0)
     try:
         fd = os.open(path, flags)
     except OSError as e:
         raise UnreadableFile(f"cannot read {name}: {e.strerror or e}") from None
-    with os.fdopen(fd, "rb") as handle:
+    try:
         mode = os.fstat(fd).st_mode
         if not stat.S_ISREG(mode):  # replaced between the two checks
             raise UnreadableFile(f"{name} is {file_kind(mode)}, not a regular file")
+        if nonblocking:
+            os.set_blocking(fd, True)
+        return os.fdopen(fd, "rb")
+    except BaseException:
+        os.close(fd)
+        raise
+
+
+def read_regular(path: str | os.PathLike[str], max_bytes: int, what: str = "") -> bytes:
+    """The bytes of ``path`` if :func:`open_regular` opens it; a file that grows while it is read
+    is cut at ``max_bytes + 1`` bytes and refused."""
+    name = f"{what} {os.fspath(path)}".lstrip()
+    with open_regular(path, max_bytes, what) as handle:
         try:
             data = handle.read(max_bytes + 1)
         except OSError as e:
             raise UnreadableFile(f"cannot read {name}: {e.strerror or e}") from None
     if len(data) > max_bytes:
-        raise UnreadableFile(too_big)
+        raise FileTooLarge(name, len(data), max_bytes)
     return data
 
 

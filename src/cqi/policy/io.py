@@ -22,28 +22,16 @@ from __future__ import annotations
 
 import json
 import os
-import stat
 from pathlib import Path
 from typing import IO, Any
 
+from cqi import files
 from cqi.errors import PolicyFormatError
-from cqi.files import write_text
+from cqi.files import FileTooLarge, UnreadableFile, write_text
 from cqi.policy.format import shown
 from cqi.policy.tree_policy import TreePolicy
 
 DEFAULT_MAX_BYTES = 64 * 2**20
-
-_KINDS = (
-    (stat.S_ISDIR, "a folder"),
-    (stat.S_ISFIFO, "a named pipe (FIFO)"),
-    (stat.S_ISCHR, "a character device"),
-    (stat.S_ISBLK, "a block device"),
-    (stat.S_ISSOCK, "a socket"),
-)
-
-
-def _kind(mode: int) -> str:
-    return next((name for test, name in _KINDS if test(mode)), "not a regular file")
 
 
 def check_max_bytes(max_bytes: Any) -> int:
@@ -55,39 +43,17 @@ def check_max_bytes(max_bytes: Any) -> int:
 
 def open_regular(path: str | os.PathLike[str], max_bytes: int) -> IO[bytes]:
     """``path`` opened for reading in binary, if it is a regular file of at most ``max_bytes``
-    bytes (symbolic links are followed); ``PolicyFormatError`` otherwise.
-
-    The type is checked with ``stat`` before opening, so that no device or pipe is ever opened,
-    and again with ``fstat`` on the descriptor, which is opened with ``O_NONBLOCK`` (a pipe put
-    in place between the two checks cannot block the open either). The size checked here is the
-    size at opening time; readers must still cap what they read (see :func:`read_capped`).
-    """
+    bytes (:func:`cqi.files.open_regular`: no device or pipe is ever opened);
+    ``PolicyFormatError`` otherwise. Readers must still cap what they read (see
+    :func:`read_capped`)."""
     try:
-        info = os.stat(path)
-    except (OSError, ValueError) as e:  # ValueError: a NUL in the path
-        raise PolicyFormatError(f"cannot read {path}: {getattr(e, 'strerror', None) or e}") from None
-    if not stat.S_ISREG(info.st_mode):
-        raise PolicyFormatError(f"{path} is {_kind(info.st_mode)}, not a regular file")
-    if info.st_size > max_bytes:
+        return files.open_regular(path, max_bytes)
+    except FileTooLarge as e:
         raise PolicyFormatError(
-            f"{path} holds {info.st_size} bytes, more than max_bytes={max_bytes}; pass a larger max_bytes to read it"
-        )
-    nonblocking = getattr(os, "O_NONBLOCK", 0)
-    flags = os.O_RDONLY | nonblocking | getattr(os, "O_BINARY", 0) | getattr(os, "O_NOCTTY", 0)
-    try:
-        fd = os.open(path, flags)
-    except OSError as e:
-        raise PolicyFormatError(f"cannot read {path}: {e.strerror or e}") from None
-    try:
-        mode = os.fstat(fd).st_mode
-        if not stat.S_ISREG(mode):
-            raise PolicyFormatError(f"{path} is {_kind(mode)}, not a regular file")
-        if nonblocking:
-            os.set_blocking(fd, True)
-        return os.fdopen(fd, "rb")
-    except BaseException:
-        os.close(fd)
-        raise
+            f"{path} holds {e.size} bytes, more than max_bytes={max_bytes}; pass a larger max_bytes to read it"
+        ) from None
+    except UnreadableFile as e:
+        raise PolicyFormatError(str(e)) from None
 
 
 def read_capped(handle: IO[bytes], max_bytes: int, what: str) -> bytes:
