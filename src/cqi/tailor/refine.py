@@ -14,10 +14,13 @@ nothing (or the budget ends):
    states that reach the branch;
 4. **thresholds together** by CMA-ES (the ``cma`` package), each scaled by the spread of the
    states at its branch;
-5. **splits** within ``max_nodes``: a leaf split by the test and pair of actions that give the
+5. **action values** (a ``Box`` action space, greedy judging): every leaf's continuous action
+   at once by CMA-ES, each leaf free to leave the recorded grid (``action_bins``) for a value of
+   its own; the refined tree's action set is the grid plus the values its leaves took;
+6. **splits** within ``max_nodes``: a leaf split by the test and pair of actions that give the
    most return, or grown two levels at once (a conjunction of two tests, which no single split
    finds when neither split alone pays);
-6. **re-growing**: a subtree collapsed and grown again, split by split, by return (building that
+7. **re-growing**: a subtree collapsed and grown again, split by split, by return (building that
    is not additive: the paper's future work).
 
 A move is *accepted* when it raises the search return, or keeps it with fewer nodes, and the
@@ -42,6 +45,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from cqi.core.actions import ActionSet
 from cqi.core.checks import check_int, check_real, check_seed
 from cqi.core.processes import run_jobs
 from cqi.core.seeding import REFINE, REFINE_VALIDATE, env_seed, resolve_seed, stream
@@ -51,7 +55,7 @@ from cqi.tailor.shapes import Branch, Leaf, Path, Shape
 from cqi.training.judge import Judge, remakeable
 from cqi.training.loop import check_env
 
-MOVES = ("prune", "actions", "tests", "thresholds", "split", "regrow")
+MOVES = ("prune", "actions", "tests", "thresholds", "values", "split", "regrow")
 QUANTILES = 12  # thresholds tried per feature at a node, at quantiles of the states there
 MAX_SPLITS = 3_000  # the most one-level splits one split move judges (drawn at random when there are more)
 MAX_GROWTHS = 2_000  # the most two-level growths one split move judges, likewise
@@ -139,6 +143,7 @@ class Search:
         self,
         search: Judge,
         validation: Judge,
+        action_set: ActionSet | None,
         n_actions: int,
         max_nodes: int,
         rng: np.random.Generator,
@@ -149,6 +154,8 @@ class Search:
         self.search, self.validation = search, validation
         self.n_actions, self.max_nodes, self.rng = n_actions, max_nodes, rng
         self.deadline, self.max_trees, self.progress = deadline, max_trees, progress
+        self.base = action_set  # the given tree's actions (a Box action space), kept in every table
+        self.table: np.ndarray | None = None  # the current tree's actions once their values were tuned
         self.judged = 0
         self.moves: list[Move] = []
         self.shape: Shape = Leaf(0, (0.0,) * n_actions)
@@ -164,21 +171,23 @@ class Search:
         if self.progress is not None:
             self.progress(n)
 
-    def search_returns(self, candidates: list[Shape]) -> np.ndarray:
+    def search_returns(self, candidates: list[Shape], table: np.ndarray | None = None) -> np.ndarray:
         """Each candidate's mean search return, raced: a candidate clearly worse than the current
         tree on the first quarter of the search episodes (its returns there minus the current
         tree's, episode by episode, average below zero by more than two standard errors) is not
         run on the rest, and scores its quarter's mean minus 1e12 (below every full score,
         ordered among the dropped). Paired on the same episodes, the test is sharp even where
-        returns vary much from one start to the next."""
+        returns vary much from one start to the next. ``table``: the actions the candidates act
+        from (default: the current tree's); given, the candidates are judged in one batch."""
         out = np.empty(len(candidates))
         n = self.search.n_episodes
         first = n // 4 if n >= RACE_EPISODES else n
-        batch = 256
+        batch = 256 if table is None else max(1, len(candidates))
+        table = self.table if table is None else table
         for i in range(0, len(candidates), batch):
             flats = [shapes.flat(c) for c in candidates[i : i + batch]]
             self.spend(len(flats))
-            returns = self.search.judge(flats, first).returns
+            returns = self.search.judge(flats, first, table).returns
             scores = returns.mean(axis=1)
             if first < n:
                 gap = returns - self.returns_first()
@@ -186,7 +195,7 @@ class Search:
                 ahead = np.flatnonzero(bound >= 0.0)
                 scores -= 1e12
                 if len(ahead):
-                    scores[ahead] = self.search.means([flats[k] for k in ahead])
+                    scores[ahead] = self.search.means([flats[k] for k in ahead], table=table)
             out[i : i + len(flats)] = scores
         return out
 
@@ -201,24 +210,31 @@ class Search:
         if self._first is None or self._first[0] != self.shape:
             n = self.search.n_episodes
             first = n // 4 if n >= RACE_EPISODES else n
-            self._first = (self.shape, self.search.judge([shapes.flat(self.shape)], first).returns[0])
+            self._first = (self.shape, self.search.judge([shapes.flat(self.shape)], first, self.table).returns[0])
         return self._first[1]
 
     def states(self) -> np.ndarray:
         """The states the current tree meets on the search episodes."""
         if self._states is None or self._states[0] != self.shape:
-            self._states = (self.shape, self.search.states(shapes.flat(self.shape)))
+            self._states = (self.shape, self.search.states(shapes.flat(self.shape), table=self.table))
         return self._states[1]
 
     # -- accepting ----------------------------------------------------------------------------
-    def offer(self, kind: str, candidates: list[tuple[Shape, str]], scores: np.ndarray | None = None) -> bool:
+    def offer(
+        self,
+        kind: str,
+        candidates: list[tuple[Shape, str]],
+        scores: np.ndarray | None = None,
+        table: np.ndarray | None = None,
+    ) -> bool:
         """Accept the best of ``candidates`` that beats the current tree on the search episodes
         (more return, or as much with fewer nodes) and is not worse on validation; the search's
-        best few are checked on validation, best first. True if one was accepted."""
+        best few are checked on validation, best first. True if one was accepted. ``table``: the
+        actions the candidates act from, when they are not the current tree's."""
         if not candidates:
             return False
         if scores is None:
-            scores = self.search_returns([c for c, _ in candidates])
+            scores = self.search_returns([c for c, _ in candidates], table)
         sizes = np.array([shapes.size(c) for c, _ in candidates])
         n = shapes.size(self.shape)
         better = (scores > self.s) | ((scores == self.s) & (sizes < n))
@@ -226,12 +242,16 @@ class Search:
         if not order:
             return False
         self.spend(len(order))
-        checked = self.validation.means([shapes.flat(candidates[i][0]) for i in order])
+        checked = self.validation.means(
+            [shapes.flat(candidates[i][0]) for i in order], table=self.table if table is None else table
+        )
         for i, v in zip(order, checked, strict=True):
             if v >= self.v:
                 shape, where = candidates[i]
                 self.moves.append(Move(kind, where, (self.s, float(scores[i])), (self.v, float(v)), (n, int(sizes[i]))))
                 self.shape, self.s, self.v = shape, float(scores[i]), float(v)
+                if table is not None:
+                    self.adopt(table)
                 self._states = None
                 return True
         return False
@@ -430,6 +450,112 @@ class Search:
             "thresholds", [(candidate(np.array([zs[k]])), "threshold by line search")], scores[k : k + 1]
         )
 
+    def values(self, generations: int = 40) -> bool:
+        """Every leaf's continuous action at once by CMA-ES (a Box action space, judged greedily):
+        leaf ``i``'s values start at its action's and move in units of a quarter of each
+        dimension's range, clipped to the bounds; a run from a step of half a unit, then, if no
+        candidate it found is kept, one from a step of two. A generation is judged in one call,
+        each candidate acting from rows of its own in one table."""
+        if self.base is None or self.search.epsilon > 0:
+            return False
+        import cma
+
+        f = shapes.flat(self.shape)
+        leaves = [i for i in range(f.n_nodes) if f.feature[i] < 0]
+        paths = [f.paths[i] for i in leaves]
+        x0 = self.current_table()[f.action[leaves]]  # one row per leaf
+        low, high = self.base.low, self.base.high
+        unit = np.where(high > low, (high - low) / 4.0, 0.0)
+        n_leaves, d = x0.shape
+
+        def rows(z: np.ndarray) -> np.ndarray:
+            values = np.clip(x0 + unit * z.reshape(n_leaves, d), low, high)
+            return values.astype(self.base.dtype).astype(np.float64)  # what the space's dtype holds
+
+        def batch(zs: list[np.ndarray]) -> tuple[list[Shape], np.ndarray]:
+            """Candidate ``c``'s leaf ``i`` acts from row ``c * n_leaves + i`` of one table."""
+            trees = [
+                shapes.with_actions(self.shape, {p: c * n_leaves + i for i, p in enumerate(paths)})
+                for c in range(len(zs))
+            ]
+            return trees, np.concatenate([rows(z) for z in zs])
+
+        dims = n_leaves * d
+        if dims < 2:
+            return self.values_line(batch)
+        popsize = max(8, 4 + int(3 * math.log(dims)))
+        options = {
+            "popsize": popsize, "seed": np.nan, "verbose": -9, "maxiter": generations, "tolflatfitness": 5,
+            "randn": lambda *shape: self.rng.standard_normal(shape), "tolfun": 0.0, "tolx": 1e-6,
+        }  # fmt: skip
+        for sigma in (0.5, 2.0):
+            es = cma.CMAEvolutionStrategy(np.zeros(dims), sigma, options)
+            found: dict[bytes, tuple[float, np.ndarray]] = {}
+            while not es.stop():
+                zs = [np.asarray(z) for z in es.ask()]
+                trees, table = batch(zs)
+                scores = self.search_returns(trees, table)
+                es.tell(zs, (-scores).tolist())
+                for z, score in zip(zs, scores.tolist(), strict=True):
+                    if score > self.s:
+                        found.setdefault(z.tobytes(), (score, z))
+            best = sorted(found.values(), key=lambda t: -t[0])[:4]
+            if best:
+                trees, table = batch([z for _, z in best])
+                offered = [(t, f"leaf action values by CMA-ES (step {sigma:g})") for t in trees]
+                if self.offer("values", offered, np.array([score for score, _ in best]), table):
+                    return True
+        return False
+
+    def values_line(self, batch: Callable[[list[np.ndarray]], tuple[list[Shape], np.ndarray]]) -> bool:
+        """One leaf of one value: a grid over +-2 units (CMA-ES needs two dimensions or more)."""
+        zs = [np.array([z]) for z in np.linspace(-2.0, 2.0, 41)]
+        trees, table = batch(zs)
+        scores = self.search_returns(trees, table)
+        k = int(np.argmax(scores))
+        if scores[k] <= self.s:
+            return False
+        trees, table = batch([zs[k]])
+        return self.offer("values", [(trees[0], "leaf action value by line search")], scores[k : k + 1], table)
+
+    def current_table(self) -> np.ndarray:
+        """The values of the current tree's actions (rows)."""
+        assert self.base is not None
+        return self.base.values if self.table is None else self.table
+
+    def adopt(self, table: np.ndarray) -> None:
+        """Make the current tree (whose leaves index ``table``) act from the given tree's actions
+        followed by the new values its leaves took: one table, each row once. A leaf's Q values
+        for a new row are those it had for the nearest old one (no learner estimated them)."""
+        assert self.base is not None
+        old = self.current_table()
+        f = shapes.flat(self.shape)
+        leaves = [i for i in range(f.n_nodes) if f.feature[i] < 0]
+        merged = [tuple(row) for row in self.base.values.tolist()]
+        index = {row: k for k, row in enumerate(merged)}
+        actions: dict[Path, int] = {}
+        for i in leaves:
+            row = tuple(table[f.action[i]].tolist())
+            if row not in index:
+                index[row] = len(merged)
+                merged.append(row)
+            actions[f.paths[i]] = index[row]
+        new = np.array(merged, dtype=np.float64)
+        scale = np.where(self.base.high > self.base.low, self.base.high - self.base.low, 1.0)
+        nearest = np.argmin((((new[:, None, :] - old[None, :, :]) / scale) ** 2).sum(axis=2), axis=1)
+        q = {f.paths[i]: tuple(f.q[i][nearest].tolist()) for i in leaves}
+        self.shape = shapes.with_actions(self.shape, actions, q)
+        self.table = new if len(new) > self.base.n else None
+        self.n_actions = len(new)
+        self._states = self._first = None
+
+    def action_set(self) -> ActionSet | None:
+        """The refined tree's action set: None when its values were not tuned (the given one)."""
+        if self.table is None or self.base is None:
+            return None
+        b = self.base
+        return ActionSet(self.table, b.low, b.high, b.shape, b.dtype)
+
     def shrink_to(self, max_nodes: int) -> None:
         """Prune until the tree has at most ``max_nodes`` nodes, each time by the collapse that
         keeps the most search return (the refinement then starts from there)."""
@@ -440,12 +566,12 @@ class Search:
                 if isinstance(s, Branch)
                 for a in range(self.n_actions)
             ]
-            scores = self.search.means([shapes.flat(c) for c, _ in options])
+            scores = self.search.means([shapes.flat(c) for c, _ in options], table=self.table)
             sizes = np.array([shapes.size(c) for c, _ in options])
             k = int(np.lexsort((-sizes, -scores))[0])
             n = shapes.size(self.shape)
             shape, where = options[k]
-            v = float(self.validation.means([shapes.flat(shape)])[0])
+            v = float(self.validation.means([shapes.flat(shape)], table=self.table)[0])
             self.moves.append(Move("prune", where, (self.s, float(scores[k])), (self.v, v), (n, int(sizes[k]))))
             self.shape, self.s, self.v, self._states = shape, float(scores[k]), v, None
 
@@ -519,7 +645,9 @@ def refine(
         Judge(env, validation_seeds, explore_seed=env_seed(seed, REFINE_VALIDATE), **common) as validation,
     ):
         deadline = started + seconds if seconds is not None else math.inf
-        state = Search(search, validation, policy.n_actions, max_nodes, rng, deadline, max_trees, progress)
+        state = Search(
+            search, validation, policy.action_set, policy.n_actions, max_nodes, rng, deadline, max_trees, progress
+        )
         given = shapes.from_policy(policy.simplify())
         state.start(given)
         search_before, before = state.s, state.v
@@ -533,7 +661,9 @@ def refine(
                         changed = True
         except OutOfBudget:
             pass
-        refined = shapes.to_policy(state.shape, policy, dict(policy.metadata)).simplify()
+        if state.table is not None:  # the values no leaf takes any more (pruned since) are dropped
+            state.adopt(state.table)
+        refined = shapes.to_policy(state.shape, policy, dict(policy.metadata), state.action_set()).simplify()
     result = Refinement(
         policy=refined, before=before, after=state.v, search_before=search_before, search_after=state.s,
         nodes_before=policy.n_nodes, nodes_after=refined.n_nodes, moves=state.moves, trees_judged=state.judged,

@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from cqi.core.actions import ActionSet
 from cqi.policy.tree_policy import TreePolicy
 
 Path = tuple[int, ...]
@@ -103,6 +104,19 @@ def with_thresholds(shape: Shape, thresholds: dict[Path, float]) -> Shape:
     return rebuild(shape, ())
 
 
+def with_actions(shape: Shape, actions: dict[Path, int], q: dict[Path, tuple[float, ...]] | None = None) -> Shape:
+    """``shape`` with the leaves at the given paths taking other actions (and, in ``q``, other
+    Q values)."""
+
+    def rebuild(s: Shape, p: Path) -> Shape:
+        if isinstance(s, Leaf):
+            new_q = s.q if q is None else q.get(p, s.q)
+            return Leaf(actions.get(p, s.action), new_q) if p in actions or new_q is not s.q else s
+        return Branch(s.feature, s.threshold, rebuild(s.left, (*p, 0)), rebuild(s.right, (*p, 1)))
+
+    return rebuild(shape, ())
+
+
 @dataclass(frozen=True)
 class Flat:
     """A shape as the parallel arrays the judge packs (pre-order node ids, root 0)."""
@@ -141,9 +155,13 @@ def flat(shape: Shape) -> Flat:
     return Flat(feature, threshold, left, right, action, q, [p for p, _ in nodes])
 
 
-def to_policy(shape: Shape, like: TreePolicy, metadata: dict[str, Any]) -> TreePolicy:
+def to_policy(
+    shape: Shape, like: TreePolicy, metadata: dict[str, Any], action_set: ActionSet | None = None
+) -> TreePolicy:
     """``shape`` as a TreePolicy with the names of ``like`` (a branch's Q is the plain average of
-    its leaves', as the learners never read it; visit frequencies unknown)."""
+    its leaves', as the learners never read it; visit frequencies unknown); acting from
+    ``action_set`` when given (a search that tuned the continuous actions: the names are then
+    the new values')."""
     f = flat(shape)
     q = f.q.copy()
     for i, p in enumerate(f.paths):
@@ -151,8 +169,9 @@ def to_policy(shape: Shape, like: TreePolicy, metadata: dict[str, Any]) -> TreeP
             q[i] = np.mean([leaf.q for leaf in leaves_under(at(shape, p))], axis=0)
     return TreePolicy(
         f.feature, f.threshold, f.children_left, f.children_right, q, action=np.where(f.feature < 0, f.action, -1),
-        feature_names=like.feature_names, action_names=like.action_names, metadata=metadata,
-        action_set=like.action_set,
+        feature_names=like.feature_names, metadata=metadata,
+        action_names=like.action_names if action_set is None else action_set.names(),
+        action_set=like.action_set if action_set is None else action_set,
     )  # fmt: skip
 
 

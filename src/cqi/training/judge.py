@@ -97,6 +97,16 @@ class Verdict:
         return self.returns.mean(axis=1)
 
 
+@dataclass(frozen=True)
+class Acting:
+    """How judged trees act: the compiled dynamics' parameters (their action table included), the
+    number of actions, and the actions' values (None: a Discrete action space)."""
+
+    params: np.ndarray | None
+    n_actions: int
+    rows: np.ndarray | None
+
+
 class Judge:
     """Scores trees by their return on fixed episodes (see the module docstring).
 
@@ -161,11 +171,14 @@ class Judge:
     def n_episodes(self) -> int:
         return len(self.seeds)
 
-    def judge(self, trees: Sequence[TreePolicy | Any], first: int | None = None) -> Verdict:
+    def judge(self, trees: Sequence[TreePolicy | Any], first: int | None = None, table: Any = None) -> Verdict:
         """Every tree on every episode (on the ``first`` episodes only, when given). A tree is a
         ``TreePolicy`` (its spaces checked against the environment's) or anything with its
         parallel arrays (``feature``, ``threshold``, ``children_left``, ``children_right``,
-        ``action``: a search's own candidates)."""
+        ``action``: a search's own candidates). ``table`` (a Box action space only): the actions
+        the trees' leaves index instead of the judge's action set, rows of values inside the
+        space's bounds (a search that tunes the values judges many tables in one call, each tree
+        indexing its own rows; exploration, at ``epsilon > 0``, draws from all of them)."""
         n = self.n_episodes if first is None else check_int("first", first, 1, self.n_episodes)
         trees = list(trees)
         if not trees:
@@ -173,40 +186,72 @@ class Judge:
         for tree in trees:
             if isinstance(tree, TreePolicy):
                 check_env(tree, self.env)
-                if tree.action_set != self.action_set:
+                if table is None and tree.action_set != self.action_set:
                     raise ValueError("a judge judges trees of one action set: give Judge(..., action_set=...)")
         packed = pack(trees)
+        acting = self._acting(table, packed)
         if self.engine == "compiled":
-            return self._judge_compiled(packed, n)
-        return self._judge_python(packed, n)
+            return self._judge_compiled(packed, n, acting)
+        return self._judge_python(packed, n, acting)
 
-    def means(self, trees: Sequence[TreePolicy | Any], first: int | None = None) -> np.ndarray:
+    def means(self, trees: Sequence[TreePolicy | Any], first: int | None = None, table: Any = None) -> np.ndarray:
         """Each tree's mean return over the episodes (the ``first`` ones, when given)."""
-        return self.judge(trees, first).means
+        return self.judge(trees, first, table).means
 
-    def states(self, tree: TreePolicy | Any, limit: int = 200_000) -> np.ndarray:
+    def states(self, tree: TreePolicy | Any, limit: int = 200_000, table: Any = None) -> np.ndarray:
         """The observations ``tree`` meets on the episodes (episode after episode, at most
         ``limit``): where a search looks for thresholds."""
         check_int("limit", limit, 1)
         packed = pack([tree])
+        acting = self._acting(table, packed)
         if self.engine == "compiled":
             out = np.zeros((limit, self._start_obs.shape[1]))
             k = self._chain.engine.trace_episodes(
-                self._chain.dynamics.params, self._starts, self._start_obs, packed.feature, packed.threshold,
-                packed.children_left, packed.children_right, packed.action, self.n_actions, self.epsilon, self.us,
+                acting.params, self._starts, self._start_obs, packed.feature, packed.threshold,
+                packed.children_left, packed.children_right, packed.action, acting.n_actions, self.epsilon, self.us,
                 self.max_steps, out,
             )  # fmt: skip
             return out[:k].copy()
         seen: list[np.ndarray] = []
-        run_episodes(self.env, self._task(packed), [(0, e) for e in range(self.n_episodes)], self.us, seen, limit)
+        task = self._task(packed, acting)
+        run_episodes(self.env, task, [(0, e) for e in range(self.n_episodes)], self.us, seen, limit)
         return np.array(seen[:limit], dtype=np.float64).reshape(-1, self.env.observation_space.shape[0])
 
-    def _task(self, packed: Packed) -> tuple:
+    def _acting(self, table: Any, packed: Packed) -> Acting:
+        """How the trees act: the judge's own actions, or ``table``'s rows (checked)."""
+        if table is None:
+            params = self._chain.dynamics.params if self.engine == "compiled" else None
+            rows = None if self.action_set is None else self.action_set.values
+            return Acting(params, self.n_actions, rows)
+        if self.action_set is None:
+            raise ValueError("a table of actions is for a Box action space; this judge acts in a Discrete one")
+        values = np.asarray(table, dtype=np.float64)
+        d = self.action_set.dims
+        if values.ndim != 2 or values.shape[1] != d or len(values) < 1:
+            raise ValueError(f"a table of actions has shape (k, {d}), k >= 1, got {values.shape}")
+        low, high = self.action_set.low, self.action_set.high
+        if not np.isfinite(values).all() or ((values < low) | (values > high)).any():
+            raise ValueError(f"every action in a table must be finite and inside [{low.tolist()}, {high.tolist()}]")
+        leaves = packed.action[packed.feature < 0]
+        if len(leaves) and (leaves.min() < 0 or leaves.max() >= len(values)):
+            raise ValueError(f"a leaf's action {int(leaves.max())} has no row in a table of {len(values)} actions")
+        values = values.astype(self.action_set.dtype).astype(np.float64)  # what the space's dtype holds
+        params = None
+        if self.engine == "compiled":
+            own = self._chain.dynamics.params[: self._chain.dynamics.n_params]
+            params = np.ascontiguousarray(np.concatenate([own, values.ravel()]))
+        return Acting(params, len(values), values)
+
+    def _task(self, packed: Packed, acting: Acting) -> tuple:
         trees = tuple(a.tolist() for a in (packed.feature, packed.threshold, packed.children_left,
                                            packed.children_right, packed.action, packed.roots))  # fmt: skip
-        return trees, self.n_actions, self.seeds, self.epsilon, self.max_steps, self.action_set
+        rows = None
+        if acting.rows is not None:
+            assert self.action_set is not None
+            rows = [row.astype(self.action_set.dtype).reshape(self.action_set.shape) for row in acting.rows]
+        return trees, acting.n_actions, self.seeds, self.epsilon, self.max_steps, rows
 
-    def _judge_compiled(self, packed: Packed, n: int) -> Verdict:
+    def _judge_compiled(self, packed: Packed, n: int, acting: Acting) -> Verdict:
         import numba
 
         shape = (packed.n_trees, n)
@@ -216,17 +261,17 @@ class Judge:
         numba.set_num_threads(min(self.workers, numba.config.NUMBA_NUM_THREADS))
         try:
             chain.engine.judge_episodes(
-                chain.dynamics.params, self._starts[:n], self._start_obs[:n], packed.feature, packed.threshold,
-                packed.children_left, packed.children_right, packed.action, packed.roots, self.n_actions,
+                acting.params, self._starts[:n], self._start_obs[:n], packed.feature, packed.threshold,
+                packed.children_left, packed.children_right, packed.action, packed.roots, acting.n_actions,
                 self.epsilon, self.us[:n], self.max_steps, returns, lengths, success,
             )  # fmt: skip
         finally:
             numba.set_num_threads(previous)
         return Verdict(returns, lengths, success if chain.dynamics.reports_success else None)
 
-    def _judge_python(self, packed: Packed, n: int) -> Verdict:
+    def _judge_python(self, packed: Packed, n: int, acting: Acting) -> Verdict:
         jobs = [(t, e) for t in range(packed.n_trees) for e in range(n)]
-        task = self._task(packed)
+        task = self._task(packed, acting)
         if self.workers == 1 or not self._remakeable or len(jobs) < 2:
             rows = run_episodes(self.env, task, jobs, self.us)
         else:
@@ -318,8 +363,7 @@ def run_episodes(
     """``(return, length, success)`` of each (tree, episode) job, stepping ``env`` from Python
     (the same rules as the compiled ``judge_episodes``); with ``seen``, the observations met are
     appended to it until it holds ``limit``."""
-    (feature, threshold, left, right, action, roots), n_actions, seeds, epsilon, max_steps, actions = task
-    rows = None if actions is None else [actions.action(i) for i in range(actions.n)]
+    (feature, threshold, left, right, action, roots), n_actions, seeds, epsilon, max_steps, rows = task
     out = []
     for t, e in jobs:
         obs, _ = env.reset(seed=seeds[e])
