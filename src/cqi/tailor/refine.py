@@ -403,8 +403,6 @@ class Search:
         """Every threshold at once by CMA-ES, each in units of the spread of its branch's states:
         a run from a step of half a spread, then, if no candidate it found is kept, one from a
         step of two spreads (farther basins). The best few candidates of a run are offered."""
-        import cma
-
         f = shapes.flat(self.shape)
         branch = [i for i in range(f.n_nodes) if f.feature[i] >= 0]
         if not branch:
@@ -420,24 +418,43 @@ class Search:
 
         if len(branch) == 1:
             return self.line_search(candidate)
-        popsize = max(8, 4 + int(3 * math.log(len(branch))))
+
+        def offer(best: list[tuple[float, np.ndarray]], sigma: float) -> bool:
+            offered = [(candidate(z), f"thresholds by CMA-ES (step {sigma:g})") for _, z in best]
+            return self.offer("thresholds", offered, np.array([score for score, _ in best]))
+
+        return self.cma_search(len(branch), lambda zs: self.search_returns([candidate(z) for z in zs]), offer,
+                               generations)  # fmt: skip
+
+    def cma_search(
+        self,
+        dims: int,
+        scores_of: Callable[[list[np.ndarray]], np.ndarray],
+        offer: Callable[[list[tuple[float, np.ndarray]], float], bool],
+        generations: int,
+    ) -> bool:
+        """CMA-ES from the origin of ``dims`` coordinates (the current tree), ``scores_of`` judging
+        a generation's points: a run from a step of 0.5, then, if ``offer`` keeps none of the best
+        few points it found that beat the current tree, one from a step of 2 (farther basins)."""
+        import cma
+
+        popsize = max(8, 4 + int(3 * math.log(dims)))
         options = {
             "popsize": popsize, "seed": np.nan, "verbose": -9, "maxiter": generations, "tolflatfitness": 5,
             "randn": lambda *shape: self.rng.standard_normal(shape), "tolfun": 0.0, "tolx": 1e-6,
         }  # fmt: skip
         for sigma in (0.5, 2.0):
-            es = cma.CMAEvolutionStrategy(np.zeros(len(branch)), sigma, options)
+            es = cma.CMAEvolutionStrategy(np.zeros(dims), sigma, options)
             found: dict[bytes, tuple[float, np.ndarray]] = {}
             while not es.stop():
                 zs = [np.asarray(z) for z in es.ask()]
-                scores = self.search_returns([candidate(z) for z in zs])
+                scores = scores_of(zs)
                 es.tell(zs, (-scores).tolist())
                 for z, score in zip(zs, scores.tolist(), strict=True):
                     if score > self.s:
                         found.setdefault(z.tobytes(), (score, z))
             best = sorted(found.values(), key=lambda t: -t[0])[:4]
-            offered = [(candidate(z), f"thresholds by CMA-ES (step {sigma:g})") for _, z in best]
-            if best and self.offer("thresholds", offered, np.array([score for score, _ in best])):
+            if best and offer(best, sigma):
                 return True
         return False
 
@@ -458,8 +475,6 @@ class Search:
         each candidate acting from rows of its own in one table."""
         if self.base is None or self.search.epsilon > 0:
             return False
-        import cma
-
         f = shapes.flat(self.shape)
         leaves = [i for i in range(f.n_nodes) if f.feature[i] < 0]
         paths = [f.paths[i] for i in leaves]
@@ -483,29 +498,13 @@ class Search:
         dims = n_leaves * d
         if dims < 2:
             return self.values_line(batch)
-        popsize = max(8, 4 + int(3 * math.log(dims)))
-        options = {
-            "popsize": popsize, "seed": np.nan, "verbose": -9, "maxiter": generations, "tolflatfitness": 5,
-            "randn": lambda *shape: self.rng.standard_normal(shape), "tolfun": 0.0, "tolx": 1e-6,
-        }  # fmt: skip
-        for sigma in (0.5, 2.0):
-            es = cma.CMAEvolutionStrategy(np.zeros(dims), sigma, options)
-            found: dict[bytes, tuple[float, np.ndarray]] = {}
-            while not es.stop():
-                zs = [np.asarray(z) for z in es.ask()]
-                trees, table = batch(zs)
-                scores = self.search_returns(trees, table)
-                es.tell(zs, (-scores).tolist())
-                for z, score in zip(zs, scores.tolist(), strict=True):
-                    if score > self.s:
-                        found.setdefault(z.tobytes(), (score, z))
-            best = sorted(found.values(), key=lambda t: -t[0])[:4]
-            if best:
-                trees, table = batch([z for _, z in best])
-                offered = [(t, f"leaf action values by CMA-ES (step {sigma:g})") for t in trees]
-                if self.offer("values", offered, np.array([score for score, _ in best]), table):
-                    return True
-        return False
+
+        def offer(best: list[tuple[float, np.ndarray]], sigma: float) -> bool:
+            trees, table = batch([z for _, z in best])
+            offered = [(t, f"leaf action values by CMA-ES (step {sigma:g})") for t in trees]
+            return self.offer("values", offered, np.array([score for score, _ in best]), table)
+
+        return self.cma_search(dims, lambda zs: self.search_returns(*batch(zs)), offer, generations)
 
     def values_line(self, batch: Callable[[list[np.ndarray]], tuple[list[Shape], np.ndarray]]) -> bool:
         """One leaf of one value: a grid over +-2 units (CMA-ES needs two dimensions or more)."""
