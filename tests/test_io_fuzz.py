@@ -7,7 +7,6 @@ import copy
 import json
 import re
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
@@ -342,32 +341,22 @@ def test_the_compiled_walk_is_the_reading_order_with_depths_parents_and_sizes(po
     assert w.parent[0] == -1 and w.depth[0] == 0 and w.sizes[0] == policy.n_nodes and w.depth.max() == policy.depth
 
 
-def test_checking_a_100000_deep_chain_costs_less_than_parsing_it(tmp_path):
-    """The loader's checks (node by node, then a Python walk of the tree) once took about 2.4
-    times as long as parsing the JSON (2.2 s of the 10.5 s ``cqi show`` took on this chain); now
-    well-formed nodes are checked list by list and the tree as whole arrays: less than the parse."""
-    n = 100_000
+def test_a_deep_chain_is_checked_and_loaded_as_it_was_saved(tmp_path):
+    """The loader's fast path (well-formed nodes checked list by list, the tree as whole arrays)
+    on a 20,000-deep chain (far beyond Python's recursion limit) gives the chain that was saved,
+    from the parsed dict and from the file. (How its time compares with the parse's on a
+    100,000-deep chain: ``benchmarks/chain_loading.py``; a 100,000-deep chain loading within the
+    default cap: ``test_loader_limits.py``.)"""
+    n = 20_000
     feature = np.r_[np.zeros(n, dtype=np.int64), -np.ones(n + 1, dtype=np.int64)]
     left = np.r_[n + np.arange(n), -np.ones(n + 1, dtype=np.int64)]
     right = np.r_[np.arange(1, n), [2 * n], -np.ones(n + 1, dtype=np.int64)]
     chain = TreePolicy(feature, np.arange(2 * n + 1, dtype=float), left, right, np.zeros((2 * n + 1, 3)))
     path = tmp_path / "chain.json"
     save_policy(chain, path)
-    raw = path.read_bytes()
-    data = parse_json(raw, "chain.json")
-
-    def best(work) -> float:
-        times = []
-        for _ in range(3):
-            start = time.perf_counter()
-            work()
-            times.append(time.perf_counter() - start)
-        return min(times)
-
-    parse = best(lambda: parse_json(raw, "chain.json"))
-    checks = best(lambda: TreePolicy.from_dict(data))
+    data = parse_json(path.read_bytes(), "chain.json")
     assert TreePolicy.from_dict(data) == chain == load_policy(path)
-    assert checks < 1.25 * parse, (checks, parse)
+    assert chain.depth == n
 
 
 @pytest.mark.parametrize(

@@ -57,9 +57,10 @@ def test_core_tests_pass_without_jit(shard):
     if os.environ.get("NUMBA_DISABLE_JIT") == "1":
         return  # already the plain-Python run
     # Two core tests are volume, not kernels: a 100,000-step keep-best run (its kernels are the
-    # training loop's, run here by the other tests) and a timing of the loader against the parser.
+    # training loop's, run here by the other tests) and a 20,000-deep chain loaded (its checks run on the
+    # other tests' small trees).
     volume = ["test_distill.py::test_keep_best_as_a_callback_returns_a_tree_seen_in_training",
-              "test_io_fuzz.py::test_checking_a_100000_deep_chain_costs_less_than_parsing_it"]  # fmt: skip
+              "test_io_fuzz.py::test_a_deep_chain_is_checked_and_loaded_as_it_was_saved"]  # fmt: skip
     deselect = [arg for name in volume if name.split("::")[0] in shard for arg in ("--deselect", str(HERE / name))]
     files = [str(HERE / name) for name in shard]
     done = subprocess.run(
