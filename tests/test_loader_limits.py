@@ -360,29 +360,39 @@ def test_settings_that_disagree_with_the_arrays_are_refused_before_building_the_
         cqi.load_learner(bad)
 
 
-@pytest.mark.parametrize(
-    ("change", "message"),
-    [
-        (dict(max_nodes=10**30), "too few for the tree alone of max_nodes=an integer of 100 bits"),
-        (dict(num_splits=10**30), r"settings are invalid: num_splits must be an integer in \[1, 1048576\]"),
-        (
-            dict(num_splits=2**62),
-            r"settings are invalid: num_splits must be an integer in \[1, 1048576\]",
-        ),  # once a crash
-        (
-            dict(num_splits=2**20),
-            r"ib.npy and fb.npy hold 189 and 1150 values; the saved settings give \(189, 301990174\)",
-        ),
-        (dict(max_nodes=True), "settings are invalid"),
-    ],
-)
-def test_settings_that_overflow_are_refused(saved, tmp_path, change, message):
+OVERFLOWS = [
+    (dict(max_nodes=10**30), "too few for the tree alone of max_nodes=an integer of 100 bits"),
+    (dict(num_splits=10**30), r"settings are invalid: num_splits must be an integer in \[1, 1048576\]"),
+    (
+        dict(num_splits=2**62),
+        r"settings are invalid: num_splits must be an integer in \[1, 1048576\]",
+    ),  # once a crash
+    (
+        dict(num_splits=2**20),
+        r"ib.npy and fb.npy hold 189 and 1150 values; the saved settings give \(189, 301990174\)",
+    ),
+    (dict(max_nodes=True), "settings are invalid"),
+]
+
+
+@pytest.fixture(scope="module")
+def overflowed(saved, tmp_path_factory) -> dict[str, dict]:
+    """Each of OVERFLOWS' learners loaded in one subprocess, by ``repr(change)``."""
+    folder = tmp_path_factory.mktemp("overflow")
+    cases = {}
+    for i, (change, _) in enumerate(OVERFLOWS):
+        meta = json.loads(members(saved)["learner.json"])
+        meta["config"].update(change)
+        bad = with_members(saved, folder / f"overflow{i}.zip", learner_json=json.dumps(meta).encode())
+        cases[repr(change)] = f"cqi.load_learner({str(bad)!r})"
+    return isolated(cases)
+
+
+@pytest.mark.parametrize(("change", "message"), OVERFLOWS)
+def test_settings_that_overflow_are_refused(overflowed, change, message):
     """Run in a subprocess: a size that wraps around in int64 once made the learner write past
     its buffers (a segmentation fault)."""
-    meta = json.loads(members(saved)["learner.json"])
-    meta["config"].update(change)
-    bad = with_members(saved, tmp_path / "overflow.zip", learner_json=json.dumps(meta).encode())
-    outcome = isolated(f"cqi.load_learner({str(bad)!r})")
+    outcome = overflowed[repr(change)]
     assert outcome["error"] == "PolicyFormatError" and re.search(message, outcome["message"]), outcome
 
 
@@ -508,7 +518,7 @@ def test_a_well_formed_archive_written_by_hand_still_loads(saved, tmp_path):
     assert cqi.load_learner(again).policy == cqi.load_learner(saved).policy
 
 
-# -- the worst cases, each in a subprocess that reports its peak memory ------------------------------
+# -- the worst cases, in a subprocess that reports its peak memory after each ---------------------------
 ISOLATED = """
 import json, resource, sys, time
 def peak_mb():  # VmHWM: the peak of this program alone (ru_maxrss may count the parent's, from before exec)
@@ -521,32 +531,40 @@ sys.path.insert(0, {tests!r})
 import gymnasium as gym
 import cqi
 cqi.CQI(gym.spaces.Box(0.0, 1.0, (1,)), gym.spaces.Discrete(2))  # compiles what building a learner runs
-baseline = peak_mb()
-start = time.perf_counter()
-out = {{"error": None, "message": ""}}
-try:
-    {code}
-except BaseException as e:
-    out = {{"error": type(e).__name__, "message": str(e)}}
-out["seconds"] = time.perf_counter() - start
-out["maxrss_mb"], out["baseline_mb"] = peak_mb(), baseline
-print(json.dumps(out))
+for name, code in json.loads(sys.argv[1]).items():
+    print(json.dumps({{"starting": name}}), flush=True)
+    baseline = peak_mb()
+    start = time.perf_counter()
+    out = {{"error": None, "message": ""}}
+    try:
+        exec(code, {{"cqi": cqi}})
+    except BaseException as e:
+        out = {{"error": type(e).__name__, "message": str(e)}}
+    out["seconds"] = time.perf_counter() - start
+    out["maxrss_mb"], out["baseline_mb"] = peak_mb(), baseline
+    print(json.dumps({{name: out}}), flush=True)
 """
 
 
-def isolated(code: str, timeout: float = 600) -> dict:
-    """Run ``code`` in a fresh interpreter (``cqi`` imported, its learner-building kernels
-    compiled); what it raised, its time and peak memory (ru_maxrss, MB). A subprocess killed or
-    timed out fails the test."""
-    script = ISOLATED.format(tests=str(Path(__file__).parent), code=code)
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=timeout)
-    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
-    return json.loads(done.stdout.splitlines()[-1])
+def isolated(cases: dict[str, str], timeout: float = 600) -> dict[str, dict]:
+    """Run each of ``cases`` (name: code), one after the other, in one fresh interpreter (``cqi``
+    imported, its learner-building kernels compiled); by name, what it raised, its time and the
+    process's peak memory once it was done (VmHWM, MB: the peak of that case or of one before it,
+    so at least that case's own). A subprocess killed or timed out fails every test of it, and
+    names the case it was running."""
+    script = ISOLATED.format(tests=str(Path(__file__).parent))
+    command = [sys.executable, "-c", script, json.dumps(cases)]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=timeout)
+    lines = [json.loads(line) for line in done.stdout.splitlines() if line.startswith("{")]
+    assert done.returncode == 0, (done.returncode, lines[-1:], done.stderr[-2000:])
+    outcomes = {name: out for line in lines for name, out in line.items() if name != "starting"}
+    assert outcomes.keys() == cases.keys(), (lines, done.stderr[-2000:])
+    return outcomes
 
 
 @pytest.fixture(scope="module")
-def worst(saved, tmp_path_factory) -> dict[str, str]:
-    """The worst cases, by name: the code that loads each one's file."""
+def worst(saved, tmp_path_factory) -> dict[str, dict]:
+    """The worst cases, by name: what loading each one's file did, all in one subprocess."""
     folder = tmp_path_factory.mktemp("worst")
     real = members(saved)
     gib_bomb = deflated(b"", 1024)
@@ -573,7 +591,22 @@ def worst(saved, tmp_path_factory) -> dict[str, str]:
     big = folder / "big.json"
     big.write_bytes(b"[" + b"0," * (40 * MIB) + b"0]")  # 80 MiB, over the 64 MiB default
     cases["an 80 MiB policy file"] = f"cqi.load_policy({str(big)!r})"
-    return cases
+    # Last, as it may take more memory than the worst cases may: a valid 100,000-deep chain.
+    n = 100_000
+    feature = np.r_[np.zeros(n, dtype=np.int64), -np.ones(n + 1, dtype=np.int64)]
+    left = np.r_[n + np.arange(n), -np.ones(n + 1, dtype=np.int64)]
+    right = np.r_[np.arange(1, n), [2 * n], -np.ones(n + 1, dtype=np.int64)]
+    chain = TreePolicy(feature, np.arange(2 * n + 1, dtype=float), left, right, np.zeros((2 * n + 1, 2)))
+    path = save_policy(chain, folder / "chain.json")
+    assert path.stat().st_size < DEFAULT_MAX_BYTES
+    cases[CHAIN] = (
+        f"p = cqi.load_policy({str(path)!r}); t = p.to_text(); d = p.to_dot()\n"
+        "assert p.depth == 100_000 and len(t) < 400 * p.n_nodes and len(d) < 200 * p.n_nodes"
+    )
+    return isolated(cases)
+
+
+CHAIN = "a valid 100,000-deep chain"
 
 
 WORST = {
@@ -591,21 +624,11 @@ WORST = {
 def test_worst_cases_fail_fast_in_little_memory(worst, case):
     if case not in worst:
         pytest.skip("needs /dev/zero")
-    outcome = isolated(worst[case])
+    outcome = worst[case]
     assert outcome["error"] == "PolicyFormatError" and re.search(WORST[case], outcome["message"]), outcome
     assert outcome["maxrss_mb"] < 500 and outcome["seconds"] < 60, outcome
 
 
-def test_a_valid_100000_deep_chain_loads_within_the_default_cap(tmp_path):
-    n = 100_000
-    feature = np.r_[np.zeros(n, dtype=np.int64), -np.ones(n + 1, dtype=np.int64)]
-    left = np.r_[n + np.arange(n), -np.ones(n + 1, dtype=np.int64)]
-    right = np.r_[np.arange(1, n), [2 * n], -np.ones(n + 1, dtype=np.int64)]
-    chain = TreePolicy(feature, np.arange(2 * n + 1, dtype=float), left, right, np.zeros((2 * n + 1, 2)))
-    path = save_policy(chain, tmp_path / "chain.json")
-    assert path.stat().st_size < DEFAULT_MAX_BYTES
-    outcome = isolated(
-        f"p = cqi.load_policy({str(path)!r}); t = p.to_text(); d = p.to_dot()\n"
-        "    assert p.depth == 100_000 and len(t) < 400 * p.n_nodes and len(d) < 200 * p.n_nodes"
-    )
+def test_a_valid_100000_deep_chain_loads_within_the_default_cap(worst):
+    outcome = worst[CHAIN]  # (its file is checked to be under the default cap where it is made)
     assert outcome["error"] is None and outcome["maxrss_mb"] < 1000, outcome
