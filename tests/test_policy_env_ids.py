@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 import cqi
+from cqi.cli.main import main
 from cqi.envs.making import choose_env, recorded_env
 from cqi.studio import create_app
 
@@ -68,33 +69,87 @@ COMMANDS = {
 }
 
 
-@pytest.mark.parametrize("command", COMMANDS)
-def test_a_recorded_module_id_is_never_imported_by_any_command(folder, command):
+# Every command on both files, in one fresh interpreter started as ``python -m cqi`` is (the
+# folder first on the path, nothing imported but what cqi imports), each through the CLI's own
+# entry point: after each, whether ``this`` or ``evilmod`` was imported, and what it printed.
+EVERY_COMMAND = """
+import contextlib, io, json, os, sys
+from cqi.cli.main import main
+outcomes = {}
+for name, argv in json.loads(sys.argv[1]).items():
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(argv)
+    imported = sorted(m for m in ("this", "evilmod") if m in sys.modules) + (["marker"] if os.path.exists(sys.argv[2]) else [])
+    outcomes[name] = dict(code=code, stdout=out.getvalue(), stderr=err.getvalue(), imported=imported)
+print(json.dumps(outcomes))
+"""
+
+
+@pytest.fixture(scope="module")
+def every_command(tmp_path_factory) -> tuple[Path, dict[str, dict]]:
+    """Each of COMMANDS on a file recording ``this:Anything-v0`` and on one recording
+    ``evilmod:X-v0``, by ``"COMMAND on MODULE"``; and the folder they ran in."""
+    folder = tmp_path_factory.mktemp("ids")
+    (folder / "evilmod.py").write_text(f"open({str(folder / MARKER)!r}, 'w').write('imported')\n")
     zen = policy_recording(folder / "zen.json", {"id": "this:Anything-v0", "kwargs": {}})
     evil = policy_recording(folder / "evil.json", {"id": "evilmod:X-v0", "kwargs": {}})
-    for path, module in ((zen, "this"), (evil, "evilmod")):
-        done = cqi_command(folder, *(a.format(p=path.name) for a in COMMANDS[command]))
-        assert "Zen of Python" not in done.stdout + done.stderr
-        refused_in_one_line(done, "names a module to import", repr(module), f"--env {module}:")
+    runs = {
+        f"{command} on {module}": [a.format(p=path.name) for a in args]
+        for command, args in COMMANDS.items()
+        for path, module in ((zen, "this"), (evil, "evilmod"))
+    }
+    env = {**os.environ, "PYTHONPATH": str(folder)}
+    done = subprocess.run(
+        [sys.executable, "-c", EVERY_COMMAND, json.dumps(runs), str(folder / MARKER)],
+        cwd=folder, env=env, capture_output=True, text=True, timeout=180,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    return folder, json.loads(done.stdout.splitlines()[-1])
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_a_recorded_module_id_is_never_imported_by_any_command(every_command, command):
+    folder, outcomes = every_command
+    for module in ("this", "evilmod"):
+        done = outcomes[f"{command} on {module}"]
+        assert done["imported"] == [], f"{command} on {module} imported {done['imported']}"
+        assert "Zen of Python" not in done["stdout"] + done["stderr"]
+        refused_in_one_line(
+            subprocess.CompletedProcess([], done["code"], done["stdout"], done["stderr"]),
+            "names a module to import", repr(module), f"--env {module}:",
+        )  # fmt: skip
     assert not (folder / MARKER).exists(), "a module named by a policy file was imported"
     assert not any((folder / name).exists() for name in ("e.gif", "m.png", "p.png"))
 
 
-def test_the_studio_refuses_a_recorded_module_id_and_still_reads_the_policy(folder):
+def test_python_m_cqi_never_imports_a_recorded_module_id(folder):
+    """The same, as a user runs it: ``python -m cqi eval`` on the file naming ``evilmod``."""
     evil = policy_recording(folder / "evil.json", {"id": "evilmod:X-v0", "kwargs": {}})
-    code = (
-        "import json, sys; from cqi.studio import create_app; "
-        "state = create_app(sys.argv[1]).state.studio.state(); print(json.dumps(state['env']))"
-    )
-    env = {**os.environ, "PYTHONPATH": str(folder)}
-    done = subprocess.run(
-        [sys.executable, "-c", code, str(evil)], cwd=folder, env=env, capture_output=True, text=True, timeout=120
-    )
-    assert done.returncode == 0, done.stderr
-    state = json.loads(done.stdout)
-    assert state["available"] is False and "names a module to import" in state["reason"]
-    assert "--env evilmod:X-v0" in state["reason"]
-    assert not (folder / MARKER).exists()
+    done = cqi_command(folder, *(a.format(p=evil.name) for a in COMMANDS["eval"]))
+    refused_in_one_line(done, "names a module to import", "'evilmod'", "--env evilmod:")
+    assert not (folder / MARKER).exists(), "a module named by a policy file was imported"
+
+
+@pytest.fixture
+def in_folder(folder: Path, monkeypatch) -> Path:
+    """``folder`` as the working folder and first on this process's path, as ``python -m cqi``
+    run there with it on PYTHONPATH has them (what it imports is forgotten afterwards)."""
+    monkeypatch.chdir(folder)
+    monkeypatch.syspath_prepend(str(folder))
+    for name in ("evilmod", "this"):
+        monkeypatch.delitem(sys.modules, name, raising=False)
+    yield folder
+    sys.modules.pop("evilmod", None)
+
+
+def test_the_studio_refuses_a_recorded_module_id_and_still_reads_the_policy(in_folder):
+    evil = policy_recording(in_folder / "evil.json", {"id": "evilmod:X-v0", "kwargs": {}})
+    state = create_app(str(evil)).state.studio.state()
+    json.dumps(state["env"])  # (as the page gets it)
+    assert state["env"]["available"] is False and "names a module to import" in state["env"]["reason"]
+    assert "--env evilmod:X-v0" in state["env"]["reason"]
+    assert not (in_folder / MARKER).exists() and "evilmod" not in sys.modules
 
 
 def test_cqi_studio_says_why_a_recorded_environment_is_not_used(folder):
@@ -117,31 +172,43 @@ def test_cqi_studio_says_why_a_recorded_environment_is_not_used(folder):
     assert "names a module to import" in err and "--env this:Anything-v0" in err
 
 
-def test_cqi_edit_copies_the_record_without_making_the_environment(folder):
-    evil = policy_recording(folder / "evil.json", {"id": "evilmod:X-v0", "kwargs": {}})
-    done = cqi_command(folder, "edit", "evil.json", "--set-action", "1=a1", "--out", "edited.json")
-    assert done.returncode == 0, done.stderr
-    assert json.loads((folder / "edited.json").read_text())["metadata"]["env"] == {"id": "evilmod:X-v0", "kwargs": {}}
-    assert not (folder / MARKER).exists()
+def test_cqi_edit_copies_the_record_without_making_the_environment(in_folder, capsys):
+    evil = policy_recording(in_folder / "evil.json", {"id": "evilmod:X-v0", "kwargs": {}})
+    assert main(["edit", "evil.json", "--set-action", "1=a1", "--out", "edited.json"]) == 0, capsys.readouterr().err
+    edited = json.loads((in_folder / "edited.json").read_text())
+    assert edited["metadata"]["env"] == {"id": "evilmod:X-v0", "kwargs": {}}
+    assert not (in_folder / MARKER).exists() and "evilmod" not in sys.modules
     assert evil.exists()
 
 
-def test_an_unregistered_recorded_id_says_how_to_give_the_module(tmp_path):
+def ran(capsys, *argv: str) -> subprocess.CompletedProcess:
+    """``cqi ARGV`` through the CLI's entry point in this process: its exit code and output."""
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(["cqi", *argv], code, out, err)
+
+
+def test_an_unregistered_recorded_id_says_how_to_give_the_module(tmp_path, monkeypatch, capsys):
     """A user's own environment (examples/walk_env.py registers ``examples/Walk-v0``): the file
     names the id only; the user names the module on the command line, and then it works."""
+    import gymnasium
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.syspath_prepend(str(EXAMPLES))
+    monkeypatch.delitem(gymnasium.envs.registry, "examples/Walk-v0", raising=False)  # (another test's import)
+    monkeypatch.delitem(sys.modules, "walk_env", raising=False)
     policy = policy_recording(tmp_path / "walk.json", {"id": "examples/Walk-v0", "kwargs": {}}, n_features=1)
-    done = cqi_command(tmp_path, "eval", "walk.json", "--steps", "10", extra_path=EXAMPLES)
+    done = ran(capsys, "eval", "walk.json", "--steps", "10")
     refused_in_one_line(done, "'examples/Walk-v0', is not registered", "--env MODULE:ID", ":examples/Walk-v0")
-    done = cqi_command(tmp_path, "eval", policy.name, "--env", "walk_env:examples/Walk-v0", "--steps", "200",
-                       "--seed", "0", extra_path=EXAMPLES)  # fmt: skip
+    done = ran(capsys, "eval", policy.name, "--env", "walk_env:examples/Walk-v0", "--steps", "200", "--seed", "0")
     assert done.returncode == 0, done.stderr
     assert done.stdout.startswith("walk.json on walk_env:examples/Walk-v0, 3 nodes, epsilon 0.05: mean reward")
 
 
-def test_a_module_id_typed_by_the_user_is_imported_as_gymnasium_does(folder):
-    policy_recording(folder / "p.json", None)
-    done = cqi_command(folder, "eval", "p.json", "--env", "evilmod:X-v0", "--steps", "10")
-    assert (folder / MARKER).exists(), "--env module:ID imports the module the user named"
+def test_a_module_id_typed_by_the_user_is_imported_as_gymnasium_does(in_folder, capsys):
+    policy_recording(in_folder / "p.json", None)
+    done = ran(capsys, "eval", "p.json", "--env", "evilmod:X-v0", "--steps", "10")
+    assert (in_folder / MARKER).exists(), "--env module:ID imports the module the user named"
     refused_in_one_line(done, "cannot make environment 'evilmod:X-v0' (--env)")
 
 
