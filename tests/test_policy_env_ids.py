@@ -80,7 +80,8 @@ for name, argv in json.loads(sys.argv[1]).items():
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = main(argv)
-    imported = sorted(m for m in ("this", "evilmod") if m in sys.modules) + (["marker"] if os.path.exists(sys.argv[2]) else [])
+    imported = sorted(m for m in ("this", "evilmod") if m in sys.modules)
+    imported += ["marker"] if os.path.exists(sys.argv[2]) else []
     outcomes[name] = dict(code=code, stdout=out.getvalue(), stderr=err.getvalue(), imported=imported)
 print(json.dumps(outcomes))
 """
