@@ -128,7 +128,7 @@ def test_a_trial_is_a_pure_function_of_what_it_is(tmp_path, capsys):
 
 def test_same_sampler_seed_same_trials(tmp_path, capsys):
     def trials(name: str, seed: str) -> list[tuple]:
-        code, db = tune(tmp_path, name, "--sampler-seed", seed, "--startup-trials", "3", trials=6)
+        code, db = tune(tmp_path, name, "--sampler-seed", seed, "--startup-trials", "3", trials=4)  # 1 by TPE
         assert code == 0
         return [
             (t.number, t.params, t.values, [(s["reward"], s["nodes"]) for s in t.user_attrs["seeds"]])
@@ -203,10 +203,10 @@ def kill_when(
     raise AssertionError(f"never saw {what}")
 
 
-def test_resume_after_kill_9_mid_trial(tmp_path):
+def test_resume_after_kill_9_mid_trial(tmp_path, monkeypatch, capsys):
     db = f"sqlite:///{tmp_path}/k.db"
-    args = cli(*TINY, "--seeds", "3", "--steps", "300000", "--trials", "6", "--storage", db, "--study", "k")
-    first = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
+    args = [*TINY, "--seeds", "3", "--steps", "300000", "--trials", "4", "--storage", db, "--study", "k"]
+    first = subprocess.Popen(cli(*args), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=tmp_path)
 
     def halfway(rows) -> bool:
         done = sum(s == "COMPLETE" for _, s, *_ in rows)
@@ -218,10 +218,10 @@ def test_resume_after_kill_9_mid_trial(tmp_path):
     assert killed == [n for n, s, *_ in seen if s == "RUNNING"]  # the trial seen halfway is the one killed
     kept = {t.number: t.values for t in complete(before)}
     assert killed and len(kept) >= 2
-    done = subprocess.run(args, capture_output=True, text=True, cwd=tmp_path, timeout=120)
-    assert done.returncode == 0, done.stderr
+    monkeypatch.chdir(tmp_path)
+    assert main(["tune", *args]) == 0, capsys.readouterr().err  # the same command again (in this process)
     after = load(db, "k")
-    assert len(complete(after)) == 6
+    assert len(complete(after)) == 4
     assert all(after.trials[n].values == v for n, v in kept.items())  # nothing finished is lost
     for n in killed:  # the dead trial failed by heartbeat and queued again with its parameters
         assert after.trials[n].state.name == "FAIL"
@@ -259,7 +259,9 @@ def slowed_cli(window: str, *args: str) -> list[str]:
 
 
 @pytest.mark.parametrize("window", list(SLOW))
-def test_a_trial_killed_before_its_configuration_is_recorded_is_not_retried_with_other_values(tmp_path, window):
+def test_a_trial_killed_before_its_configuration_is_recorded_is_not_retried_with_other_values(
+    tmp_path, monkeypatch, capsys, window
+):
     """kill -9 while Optuna stores a trial's parameters one by one (or before it draws any): a
     copy of the trial would hold some of them or none and draw the rest anew, a configuration no
     trial had (the kill -9 test once failed so, its kill landing on the next trial:
@@ -277,8 +279,8 @@ def test_a_trial_killed_before_its_configuration_is_recorded_is_not_retried_with
     seen = kill_when(slowed, db, "w", wanted, f"a trial killed {window}")
     killed = [n for n, s, *_ in seen if s == "RUNNING"]
     assert len(killed) == 1 and not any(recorded for n, _, _, _, recorded in seen if n in killed)
-    done = subprocess.run(cli(*args), capture_output=True, text=True, cwd=tmp_path, timeout=120)
-    assert done.returncode == 0, done.stderr
+    monkeypatch.chdir(tmp_path)
+    assert main(["tune", *args]) == 0, capsys.readouterr().err  # the command again, unslowed (in this process)
     study = load(db, "w")
     assert study.trials[killed[0]].state.name == "FAIL"
     assert not [t.number for t in study.trials if t.system_attrs.get("failed_trial") == killed[0]]
@@ -518,6 +520,12 @@ PLAIN = {"gamma": 0.8, "alpha": 0.05, "split_threshold_max": 1.0, "num_splits": 
 SCHEDULE = {"epsilon_start": 1.0, "epsilon_end": 0.05, "epsilon_fraction": 0.2}
 
 
+def untimed(seed_result: dict) -> dict:
+    """A seed's record without its wall time (which a compiling or busy machine stretches)."""
+    assert seed_result["seconds"] >= 0
+    return {k: v for k, v in seed_result.items() if k != "seconds"}
+
+
 def test_a_plain_trial_seed_is_exactly_one_learn_call():
     """run_seed trains by run_procedure; with the plain procedure it gives what a direct learn
     with the same seeds gives, and its seeds are the ones trials had before procedures existed."""
@@ -531,10 +539,7 @@ def test_a_plain_trial_seed_is_exactly_one_learn_call():
     identity = {"env": protocol.env, "algo": "cqi", "params": PLAIN, "schedule": SCHEDULE, "steps": 30000}
     assert got["train_seed"] == derived_seed(identity, 0, "train")
     assert got["eval_seed"] == derived_seed(identity, 0, "evaluate")
-    assert run_seed(protocol, PLAIN, SCHEDULE, 0, dict(PROCEDURE)) == {
-        **got,
-        "seconds": pytest.approx(got["seconds"], abs=5),
-    }
+    assert untimed(run_seed(protocol, PLAIN, SCHEDULE, 0, dict(PROCEDURE))) == untimed(got)
     env = EnvChoice(protocol.env).make()
     agent = CQI(env.observation_space, env.action_space, seed=got["train_seed"], **PLAIN)
     agent.learn(env, 30000, epsilon=LinearSchedule(1.0, 0.05, 6000))
@@ -559,7 +564,7 @@ def test_a_trial_with_a_procedure_counts_the_chosen_trees_nodes():
     assert max(got["learner_nodes"]) > got["nodes"]
     # select_epsilon came later: at its default it leaves a trial's seeds as they were; another value is another trial
     same = run_seed(protocol, PLAIN, SCHEDULE, 0, {**procedure, "select_epsilon": 0.0})
-    assert same == {**got, "seconds": pytest.approx(got["seconds"], abs=5)}
+    assert untimed(same) == untimed(got)
     other = run_seed(protocol, PLAIN, SCHEDULE, 0, {**procedure, "select_epsilon": 0.1})
     assert other["train_seed"] != got["train_seed"]
 
