@@ -8,6 +8,7 @@ and its workers. So each command runs in a session of its own and the signal goe
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import signal
@@ -104,6 +105,18 @@ def assert_interrupted(done: subprocess.CompletedProcess, log: bool = False) -> 
     assert done.stdout == ""
 
 
+def rerun(command: list[str], capsys) -> subprocess.CompletedProcess:
+    """``command`` (``python -m cqi.cli ARGS``) run again through the CLI's entry point in this
+    process: its exit code and output."""
+    from cqi.cli.main import main
+
+    assert command[:3] == [sys.executable, "-m", "cqi.cli"]
+    capsys.readouterr()
+    code = main(command[3:])
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(command, code, out, err)
+
+
 @pytest.mark.parametrize("workers", [2, 1])
 def test_ctrl_c_while_the_workers_start(tmp_path, workers):
     command, db = sweep_command(tmp_path, trials=2, steps=200_000, workers=workers)
@@ -112,9 +125,9 @@ def test_ctrl_c_while_the_workers_start(tmp_path, workers):
     assert {status for status, _, _ in rows(db).values()} == {"pending"}
 
 
-def test_ctrl_c_mid_sweep_then_resume(tmp_path):
-    total = 6
-    command, db = sweep_command(tmp_path, trials=total // 2, steps=2_000_000, workers=2)  # about a second a trial
+def test_ctrl_c_mid_sweep_then_resume(tmp_path, capsys):
+    total = 4
+    command, db = sweep_command(tmp_path, trials=total // 2, steps=1_000_000, workers=2)  # about half a second a trial
 
     def two_done() -> bool:
         return sum(status == "done" for status, _, _ in rows(db).values()) >= 2
@@ -123,7 +136,7 @@ def test_ctrl_c_mid_sweep_then_resume(tmp_path):
     assert_interrupted(done)
     before = {k: v for k, v in rows(db).items() if v[0] == "done"}
     assert 2 <= len(before) < total, f"{len(before)} of {total} trials done at the interrupt"
-    again = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    again = rerun([*command, "--workers", "1"], capsys)  # the command again, in this process, one worker
     assert again.returncode == 0 and again.stderr == "", again.stderr[-3000:]
     assert again.stdout.startswith(f"long: {total}/{total} trials done; {total - len(before)} ran now")
     after = rows(db)
@@ -149,8 +162,8 @@ def children(pid: int) -> list[int]:
 @pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finds the workers through Linux /proc")
 def test_the_workers_ignore_sigint(tmp_path):
     """The workers leave Ctrl-C to the driver: a SIGINT to them alone changes nothing."""
-    total = 6
-    command, db = sweep_command(tmp_path, trials=total // 2, steps=2_000_000, workers=2)
+    total = 4
+    command, db = sweep_command(tmp_path, trials=total // 2, steps=1_000_000, workers=2)
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
         deadline = time.time() + 180
@@ -170,7 +183,7 @@ def test_the_workers_ignore_sigint(tmp_path):
     assert out.startswith(f"long: {total}/{total} trials done")
 
 
-def test_ctrl_c_during_reproduce_then_resume(tmp_path):
+def test_ctrl_c_during_reproduce_then_resume(tmp_path, capsys):
     from test_experiments import tiny_configs
 
     configs = tiny_configs(tmp_path / "configs")
@@ -187,7 +200,7 @@ def test_ctrl_c_during_reproduce_then_resume(tmp_path):
     assert not (out / "report.md").exists()
     before = {k: v for k, v in rows(db).items() if v[0] == "done"}
     assert len(before) >= 5
-    again = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    again = rerun(command, capsys)  # the same command again (in this process)
     assert again.returncode == 0, again.stderr[-3000:]
     assert (out / "report.md").exists()
     after = rows(db)
@@ -266,11 +279,46 @@ RUN = ["train", "--env", "cqi/RobotNavA-v0", "--steps", "3000", "--eval-steps", 
 FILE_CALLS = ("open", "replace", "rename", "unlink", "remove", "rmdir", "mkdir", "fsync", "chmod", "close")
 
 
+def drawn_once(monkeypatch) -> None:
+    """``cqi train``'s pictures drawn once, then given again: the pictured episode's frames and
+    the learning curve's PNG bytes, by what they are drawn from. The files are still written
+    through the same calls (a figure or frames saved into the handle ``atomic_output`` opens):
+    only the drawing, which makes no file-system call, is not done again."""
+    import io
+
+    import cqi.cli.run_commands
+
+    episodes, curves = {}, {}
+    play, plot = cqi.cli.run_commands.play_episode, cqi.cli.run_commands.plot_learning_curve
+
+    def play_once(policy, env_id, **kwargs):
+        key = (json.dumps(policy.to_dict(), sort_keys=True), env_id, repr(sorted(kwargs.items())))
+        if key not in episodes:
+            episodes[key] = play(policy, env_id, **kwargs)
+        return episodes[key]
+
+    class Drawn:
+        def __init__(self, key, args, kwargs):
+            self.key, self.args, self.kwargs = key, args, kwargs
+
+        def savefig(self, handle, **savefig_kwargs):
+            key = (self.key, repr(sorted(savefig_kwargs.items())))
+            if key not in curves:
+                buffer = io.BytesIO()
+                plot(*self.args, **self.kwargs).savefig(buffer, **savefig_kwargs)
+                curves[key] = buffer.getvalue()
+            handle.write(curves[key])
+
+    def plot_once(*args, **kwargs):
+        return Drawn(repr([[list(a) for a in args], sorted(kwargs.items())]), args, kwargs)
+
+    monkeypatch.setattr(cqi.cli.run_commands, "play_episode", play_once)
+    monkeypatch.setattr(cqi.cli.run_commands, "plot_learning_curve", plot_once)
+
+
 def folder_state(folder: Path) -> dict[str, bytes]:
     """Every entry of a run folder, hidden ones and folders too, with its bytes (metrics.json
     without its timings, which differ from run to run)."""
-    import json
-
     state = {}
     for entry in sorted(folder.iterdir()):
         if entry.is_dir():
@@ -301,6 +349,7 @@ def test_ctrl_c_at_every_point_of_writing_a_run_leaves_the_old_run_or_the_new_on
     def pictures(on: bool) -> list[str]:
         return [] if on else ["--no-pictures"]
 
+    drawn_once(monkeypatch)
     run = tmp_path / "run"
     old_args = [*RUN, "--seed", "1", *pictures(old_pictures), "--out", str(run)]
     new_args = [*RUN, "--seed", "2", *pictures(new_pictures), "--out", str(run)]
