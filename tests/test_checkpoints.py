@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import cqi
-from budget import examples
+from budget import examples, steps
 from cqi.core.tree import I_LAST_LEAF, I_N_NODES, INT_HEADER
 from mdps import Corridor
 
@@ -53,7 +53,7 @@ def test_save_load_resumes_exactly(tmp_path, cls, kw):
 
 def test_load_checks_the_class_and_keeps_names(tmp_path):
     env = gym.make("cqi/RobotNavA-v0")
-    agent = trained(cqi.CQI, env, 20_000, alpha=0.05, split_threshold_max=1.0)
+    agent = trained(cqi.CQI, env, steps(20_000, 5_000), alpha=0.05, split_threshold_max=1.0)
     path = agent.save(tmp_path / "a.zip")
     back = cqi.load_learner(path)
     assert (
@@ -100,7 +100,7 @@ def edit_json(fn):
 @pytest.fixture(scope="module")
 def saved(tmp_path_factory):
     env = gym.make("cqi/RobotNavA-v0")
-    agent = trained(cqi.CQI, env, 60_000, alpha=0.05, split_threshold_max=1.0)
+    agent = trained(cqi.CQI, env, steps(60_000, 20_000), alpha=0.05, split_threshold_max=1.0)
     agent.act(env.reset(seed=0)[0], 0.5)
     assert agent.n_nodes >= 5 and agent._uniforms
     return agent.save(tmp_path_factory.mktemp("ck") / "agent.zip")

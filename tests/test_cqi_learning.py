@@ -9,17 +9,18 @@ import pytest
 
 import cqi
 import cqi.training.loop
+from budget import steps
 from mdps import Corridor, ThresholdMDP
 
 pytestmark = pytest.mark.core
 
 
-def threshold_agent(seed: int = 0, **kw) -> cqi.CQI:
+def threshold_agent(seed: int = 0, n_steps: int = 20_000, **kw) -> cqi.CQI:
     env = ThresholdMDP(0.6)
     params = dict(gamma=0.8, alpha=0.05, num_splits=4, split_threshold_max=1.0, seed=seed)
     params.update(kw)
     agent = cqi.CQI(env.observation_space, env.action_space, **params)
-    agent.learn(env, 20_000, epsilon=cqi.LinearSchedule(1.0, 0.1, 5_000))
+    agent.learn(env, n_steps, epsilon=cqi.LinearSchedule(1.0, 0.1, 5_000))
     return agent
 
 
@@ -55,7 +56,8 @@ def tree_json(agent: cqi.CQI) -> str:
 
 
 def test_same_seed_same_tree_different_seed_different_run():
-    a, b, c = threshold_agent(5), threshold_agent(5), threshold_agent(6)
+    n = steps(20_000, 5_000)
+    a, b, c = threshold_agent(5, n), threshold_agent(5, n), threshold_agent(6, n)
     assert tree_json(a) == tree_json(b)
     assert np.array_equal(a._fb, b._fb) and np.array_equal(a._ib, b._ib)
     assert not np.array_equal(a._fb, c._fb)
@@ -112,7 +114,8 @@ def test_learn_continues_counting_steps_and_schedule():
     assert seen == [(1_000, 1_000, 1_000), (1_500, 500, 500)]
 
 
-def test_callback_can_stop_training_and_sees_splits():
+def test_callback_can_stop_training_and_sees_splits(monkeypatch):
+    monkeypatch.setattr(cqi.training.loop, "CHUNK_STEPS", steps(cqi.training.loop.CHUNK_STEPS, 8_192))
     env = ThresholdMDP(0.6)
     agent = cqi.CQI(
         env.observation_space,
@@ -130,6 +133,6 @@ def test_callback_can_stop_training_and_sees_splits():
     assert agent.num_timesteps == 2 * cqi.training.loop.CHUNK_STEPS
     assert len(episodes.rewards) == agent.num_timesteps  # one-step episodes
     assert episodes.end_steps[:3] == [1, 2, 3]
-    assert len(snapshots.policies) == (agent.n_nodes - 1) // 2
+    assert agent.n_nodes > 1 and len(snapshots.policies) == (agent.n_nodes - 1) // 2
     sizes = [p.n_nodes for p in snapshots.policies]
     assert sizes == list(range(1, agent.n_nodes - 1, 2))

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 import cqi
+from budget import steps
 from cqi.core.tree import tree_views
 from cqi.rules.cqi import F_SPLIT_THRESHOLD, NO_CANDIDATE, cqi_views, mix
 from mdps import unit_spaces
@@ -152,7 +153,7 @@ def test_data_candidates_learn_and_round_trip(tmp_path):
     env = gym.make("CartPole-v1")
     agent = cqi.CQI(env.observation_space, env.action_space, seed=3, candidates="data", gamma=0.99,
                     split_threshold_max=1.0, split_cost=0.001)  # fmt: skip
-    agent.learn(env, 60_000)
+    agent.learn(env, steps(60_000, 20_000))
     assert agent.n_nodes > 1
     t, c = views(agent)
     thresholds = t.threshold[: agent.n_nodes][t.feature[: agent.n_nodes] >= 0]

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import cqi
+from budget import steps
 from cqi.core.tree import tree_views
 from cqi.rules.cqi import F_SPLIT_THRESHOLD, cqi_views
 from mdps import Corridor, ThresholdMDP, unit_spaces
@@ -78,7 +79,7 @@ def test_5_no_nan_or_infinite_thresholds_from_unbounded_spaces():
         split_threshold_max=1.0,
         seed=0,
     )
-    agent.learn(env, 30_000)
+    agent.learn(env, steps(30_000, 10_000))
     policy = agent.policy
     branches = policy.feature >= 0
     assert branches.any() and np.isfinite(policy.threshold[branches]).all()

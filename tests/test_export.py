@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 import cqi
+from budget import sizes
 from cqi import PolicyFormatError, TreePolicy
 from cqi.policy.export import ACTION_COLOURS, action_colour, node_label
 
@@ -241,7 +242,7 @@ def test_text_deeper_than_32_levels_keeps_its_indentation_and_says_the_depth():
 def test_exports_stay_linear_in_the_size_of_very_deep_trees():
     """A valid 100,000-deep chain (before: text quadratic in the depth, 20,000 levels took 30 s
     and 7.7 GB). The 3,000-deep chain first, so that a quadratic export fails on it quickly."""
-    for n in (3_000, 100_000):
+    for n in sizes((3_000, 100_000), (3_000,)):  # (plain Python: the same code on the smaller chain)
         policy = chain(n)
         text = policy.to_text(show_q=True, show_visits=True, show_ids=True)
         assert text.count("\n") == 3 * n + 1 and len(text) < 400 * policy.n_nodes

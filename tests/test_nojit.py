@@ -58,9 +58,13 @@ def test_core_tests_pass_without_jit(shard):
         return  # already the plain-Python run
     # Two core tests are volume, not kernels: a 100,000-step keep-best run (its kernels are the
     # training loop's, run here by the other tests) and a 20,000-deep chain loaded (its checks run on the
-    # other tests' small trees).
+    # other tests' small trees). Three start a fresh interpreter to see which modules a command
+    # imports: no kernel runs there, and they ran in the compiled run.
     volume = ["test_distill.py::test_keep_best_as_a_callback_returns_a_tree_seen_in_training",
-              "test_io_fuzz.py::test_a_deep_chain_is_checked_and_loaded_as_it_was_saved"]  # fmt: skip
+              "test_io_fuzz.py::test_a_deep_chain_is_checked_and_loaded_as_it_was_saved",
+              "test_export.py::test_cqi_show_imports_only_what_it_needs",
+              "test_export.py::test_each_command_parses_its_own_flags_when_only_its_module_is_loaded",
+              "test_export.py::test_the_modules_the_readme_names_are_reached_from_cqi"]  # fmt: skip
     deselect = [arg for name in volume if name.split("::")[0] in shard for arg in ("--deselect", str(HERE / name))]
     files = [str(HERE / name) for name in shard]
     done = subprocess.run(
