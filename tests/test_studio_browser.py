@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 
 import cqi
-from test_studio_support import EVAL, MAIN_JOB, cartpole_policy, cqi_eval, unknown_env_policy
+from test_studio_support import EVAL, cartpole_policy, cqi_eval, train_main_job, unknown_env_policy
 
 CHROMIUM = shutil.which("chromium") or next((p for p in ("/usr/bin/chromium",) if os.path.exists(p)), None)
 pytestmark = pytest.mark.skipif(
@@ -92,13 +92,17 @@ def browser(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def main_job(tmp_path_factory) -> Path:
-    """The README's main job, run as the README runs it."""
-    folder = tmp_path_factory.mktemp("readme")
-    done = subprocess.run(
-        [sys.executable, "-m", "cqi", *MAIN_JOB.split()], cwd=folder, capture_output=True, text=True, timeout=300
-    )
-    assert done.returncode == 0, done.stderr
-    return folder / "run" / "policy.json"
+    """The README's main job, run with the README's flags (in this process, without its pictures)."""
+    return train_main_job(tmp_path_factory.mktemp("readme"))
+
+
+@pytest.fixture(scope="module")
+def main_studio(main_job) -> Iterator[str]:
+    """One ``cqi studio`` on the main job for the tests that edit nothing (refused edits,
+    explanations and evaluations leave the tree and its edit list as they were); each opens a
+    page of its own."""
+    with studio(main_job) as url:
+        yield url
 
 
 def open_page(browser, url):
@@ -238,80 +242,80 @@ def test_turn_left_instead_of_right_by_clicking_and_see_what_cqi_eval_says(brows
 
 
 # -- the tester's findings on the page (issue 16, item 17), each on the README's main job -------
-def test_edge_labels_never_overlap_each_other_nodes_or_ids(browser, main_job):
+def test_edge_labels_never_overlap_each_other_nodes_or_ids(browser, main_studio):
     """Under dense branches (#3 and #10) "true" and "false" ran together (4 px apart: "true false");
     now every two labels side by side are at least 12 px apart."""
-    with studio(main_job) as url:
-        page, problems = open_page(browser, url)
-        expect(page.locator("#tree .node")).to_have_count(13)
-        labels = boxes_of(page, "#tree .edge-label")
-        assert len(labels) == 12 and sorted(b["text"] for b in labels) == ["false"] * 6 + ["true"] * 6
-        for i, a in enumerate(labels):
-            assert not any(overlap(a, b, margin=12) for b in labels[i + 1 :]), a
-        for other in boxes_of(page, "#tree .node .box") + boxes_of(page, "#tree .node .node-id"):
-            assert not any(overlap(label, other) for label in labels), other
-        assert not problems, problems
-        page.close()
+    url = main_studio
+    page, problems = open_page(browser, url)
+    expect(page.locator("#tree .node")).to_have_count(13)
+    labels = boxes_of(page, "#tree .edge-label")
+    assert len(labels) == 12 and sorted(b["text"] for b in labels) == ["false"] * 6 + ["true"] * 6
+    for i, a in enumerate(labels):
+        assert not any(overlap(a, b, margin=12) for b in labels[i + 1 :]), a
+    for other in boxes_of(page, "#tree .node .box") + boxes_of(page, "#tree .node .node-id"):
+        assert not any(overlap(label, other) for label in labels), other
+    assert not problems, problems
+    page.close()
 
 
-def test_explained_values_show_every_digit(browser, main_job):
+def test_explained_values_show_every_digit(browser, main_studio):
     """A state's values have 17 significant digits; the explain boxes cut them off."""
-    with studio(main_job) as url:
-        page, problems = open_page(browser, url)
-        page.locator('#tree [data-node="12"]').click()
-        page.click("#explain-node")
-        expect(page.locator("#explanation")).to_contain_text("takes right after 5 tests")
-        inputs = page.locator("#obs-fields input")
-        values = [inputs.nth(i).input_value() for i in range(inputs.count())]
-        assert len(values) == 4 and max(len(v) for v in values) >= 17, values
-        fits = "els => els.map(e => e.scrollWidth <= e.clientWidth)"
-        assert page.eval_on_selector_all("#obs-fields input", fits) == [True] * 4
-        inputs.nth(0).fill("-1.2345678901234567e-308")  # the longest a float64 is written
-        assert page.eval_on_selector_all("#obs-fields input", fits) == [True] * 4
-        assert not problems, problems
-        page.close()
+    url = main_studio
+    page, problems = open_page(browser, url)
+    page.locator('#tree [data-node="12"]').click()
+    page.click("#explain-node")
+    expect(page.locator("#explanation")).to_contain_text("takes right after 5 tests")
+    inputs = page.locator("#obs-fields input")
+    values = [inputs.nth(i).input_value() for i in range(inputs.count())]
+    assert len(values) == 4 and max(len(v) for v in values) >= 17, values
+    fits = "els => els.map(e => e.scrollWidth <= e.clientWidth)"
+    assert page.eval_on_selector_all("#obs-fields input", fits) == [True] * 4
+    inputs.nth(0).fill("-1.2345678901234567e-308")  # the longest a float64 is written
+    assert page.eval_on_selector_all("#obs-fields input", fits) == [True] * 4
+    assert not problems, problems
+    page.close()
 
 
-def test_the_edits_list_names_the_loaded_file_once(browser, main_job):
+def test_the_edits_list_names_the_loaded_file_once(browser, main_studio):
     """It opened with "loaded policy.json: 13 nodes \u2014 13 nodes"."""
-    with studio(main_job) as url:
-        page, problems = open_page(browser, url)
-        expect(page.locator("#history li")).to_have_text(["loaded policy.json \u2014 13 nodes, shown"])
-        assert not problems, problems
-        page.close()
+    url = main_studio
+    page, problems = open_page(browser, url)
+    expect(page.locator("#history li")).to_have_text(["loaded policy.json \u2014 13 nodes, shown"])
+    assert not problems, problems
+    page.close()
 
 
-def test_an_emptied_threshold_box_is_said_in_words(browser, main_job):
+def test_an_emptied_threshold_box_is_said_in_words(browser, main_studio):
     """It showed "threshold must be a number, got None": Python's None, in the page."""
-    with studio(main_job) as url:
-        page, problems = open_page(browser, url)
-        page.locator('#tree [data-node="0"]').click()
-        page.fill("#threshold-input", "")
-        page.click("#node-details button[type=submit]")
-        expect(page.locator("#notice")).to_have_text(
-            "Refused: enter a number as the new threshold of hole_distance (for example 3.536)"
-        )
-        expect(page.locator("#history li")).to_have_count(1)
-        page.evaluate("fetch('/api/edit', {method: 'POST', headers: {'Content-Type': 'application/json'},"
-                      " body: JSON.stringify({edit: 'set_threshold', node: 0, threshold: null})})"
-                      ".then(r => r.json()).then(d => { window.refusal = d.error; })")  # fmt: skip
-        page.wait_for_function("window.refusal !== undefined")
-        assert page.evaluate("window.refusal") == "threshold is missing: give a number"  # (and from a script)
-        assert problems == ["console: Failed to load resource: the server responded with a status of 400 (Bad Request)"]
-        page.close()
+    url = main_studio
+    page, problems = open_page(browser, url)
+    page.locator('#tree [data-node="0"]').click()
+    page.fill("#threshold-input", "")
+    page.click("#node-details button[type=submit]")
+    expect(page.locator("#notice")).to_have_text(
+        "Refused: enter a number as the new threshold of hole_distance (for example 3.536)"
+    )
+    expect(page.locator("#history li")).to_have_count(1)
+    page.evaluate("fetch('/api/edit', {method: 'POST', headers: {'Content-Type': 'application/json'},"
+                  " body: JSON.stringify({edit: 'set_threshold', node: 0, threshold: null})})"
+                  ".then(r => r.json()).then(d => { window.refusal = d.error; })")  # fmt: skip
+    page.wait_for_function("window.refusal !== undefined")
+    assert page.evaluate("window.refusal") == "threshold is missing: give a number"  # (and from a script)
+    assert problems == ["console: Failed to load resource: the server responded with a status of 400 (Bad Request)"]
+    page.close()
 
 
-def test_the_action_maps_say_what_the_dashed_square_is(browser, main_job):
-    with studio(main_job) as url:
-        page, problems = open_page(browser, url)
-        page.fill("#eval-steps", "2000")
-        page.click("#evaluate")
-        expect(page.locator(".map img")).to_have_count(2, timeout=SLOW)
-        expect(page.locator("#map-legend")).to_contain_text(
-            "The dashed square is where episodes start (the robot is placed uniformly in it)"
-        )
-        assert not problems, problems
-        page.close()
+def test_the_action_maps_say_what_the_dashed_square_is(browser, main_studio):
+    url = main_studio
+    page, problems = open_page(browser, url)
+    page.fill("#eval-steps", "2000")
+    page.click("#evaluate")
+    expect(page.locator(".map img")).to_have_count(2, timeout=SLOW)
+    expect(page.locator("#map-legend")).to_contain_text(
+        "The dashed square is where episodes start (the robot is placed uniformly in it)"
+    )
+    assert not problems, problems
+    page.close()
 
 
 def test_a_cartpole_policy_edits_evaluates_and_says_what_it_cannot_show(browser, tmp_path):

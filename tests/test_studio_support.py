@@ -3,9 +3,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -63,9 +63,11 @@ def unknown_env_policy(path: Path) -> Path:
 
 
 def cqi_eval(policy_file: Path, steps: int = 50_000, epsilon: float = 0.05, seed: int = 0) -> dict[str, Any]:
-    """``cqi eval POLICY --steps --epsilon --seed --json``, run as a separate command."""
-    command = [sys.executable, "-m", "cqi", "eval", str(policy_file), "--steps", str(steps)]
-    command += ["--epsilon", str(epsilon), "--seed", str(seed), "--json"]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=120, check=False)
-    assert done.returncode == 0, done.stderr
-    return json.loads(done.stdout)
+    """``cqi eval POLICY --steps --epsilon --seed --json``, through the command's entry point
+    (in this process: what it prints is what the command prints)."""
+    argv = ["eval", str(policy_file), "--steps", str(steps), "--epsilon", str(epsilon), "--seed", str(seed), "--json"]
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(argv)
+    assert code == 0, err.getvalue()
+    return json.loads(out.getvalue())
