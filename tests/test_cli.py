@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import pytest
@@ -253,14 +254,24 @@ def test_train_help_says_where_each_default_comes_from_and_which_algo_takes_it(c
     assert "a flag left out takes the preset's value" in description
 
 
-def test_the_pictured_episode_says_where_the_picture_stops(tmp_path, capsys):
+def test_the_pictured_episode_says_where_the_picture_stops(tmp_path, capsys, monkeypatch):
     """CartPole's pictured episode stops at 200 steps of its 500: "reward 200, 200 steps" read as
     a failure, so the line says the picture stopped there and where the episode would end."""
+    import cqi.cli.run_commands
     from cqi.cli.run_commands import save_pictures
     from cqi.envs.making import EnvChoice
     from cqi.files import FileSet
     from cqi.plots.episodes import record_episode
 
+    # The words are what is checked here: the frames are still saved, through the real writer,
+    # but each cut to a few pixels (a GIF of 200 full CartPole frames takes seconds to encode).
+    real_save_frames, saved = cqi.cli.run_commands.save_frames, []
+
+    def save_small_frames(frames, path, **kwargs):
+        saved.append((Path(path).suffix, len(frames)))
+        return real_save_frames([f[::40, ::40] for f in frames], path, **kwargs)
+
+    monkeypatch.setattr(cqi.cli.run_commands, "save_frames", save_small_frames)
     balance = cqi.TreePolicy([3, -1, -1], [0.0, 0, 0], [1, -1, -1], [2, -1, -1], [[0, 0], [1, 0], [0, 1]])
     frames, _, _ = record_episode(balance, "CartPole-v1", seed=0, max_steps=500)
     assert 200 < len(frames) - 1 < 500  # the episode runs past the picture's 200 steps, and ends
@@ -273,9 +284,11 @@ def test_the_pictured_episode_says_where_the_picture_stops(tmp_path, capsys):
     with FileSet(tmp_path) as files:
         save_pictures(balance, EnvChoice("CartPole-v1"), files, 0, max_episode_steps=100)  # (--max-episode-steps)
     assert capsys.readouterr().out == "pictured episode (seed 0, no exploration): reward 100, 100 steps\n"
+    assert (tmp_path / "episode.gif").read_bytes()[:6] == b"GIF89a"
     cqi.save_policy(balance, tmp_path / "balance.json")
     gif = str(tmp_path / "e.gif")
     assert main(["render", str(tmp_path / "balance.json"), "--env", "CartPole-v1", "--seed", "0", "--out", gif]) == 0
     assert capsys.readouterr().out == (
         f"wrote {gif}: its first 200 steps (--max-steps 200; the episode limit is 500 steps), reward 200\n"
     )
+    assert saved == [(".png", 201), (".gif", 201), (".png", 101), (".gif", 101), (".gif", 201)]  # (the first frame too)
