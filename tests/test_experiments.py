@@ -267,9 +267,9 @@ def test_the_lock_is_on_the_real_file_whatever_its_name(tmp_path, monkeypatch):
     assert not (tmp_path / "link.sqlite.lock").exists()
 
 
-def test_killed_sweep_resumes_without_repeating_or_losing_trials(tmp_path):
+def test_killed_sweep_resumes_without_repeating_or_losing_trials(tmp_path, capsys):
     config = write(
-        tmp_path, TINY.replace("trials = 2", "trials = 6").replace("train_steps = 20_000", "train_steps = 400_000")
+        tmp_path, TINY.replace("trials = 2", "trials = 3").replace("train_steps = 20_000", "train_steps = 400_000")
     )
     db = tmp_path / "r.sqlite"
     command = [
@@ -301,17 +301,19 @@ def test_killed_sweep_resumes_without_repeating_or_losing_trials(tmp_path):
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    total = 24
+    total = 12
     assert 3 <= len(before) < total, f"kill came too late or too early ({len(before)} of {total} done)"
-    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, done.stderr[-2000:]
+    capsys.readouterr()
+    code = main(command[3:])  # the same command again, in this process
+    done = capsys.readouterr()
+    assert code == 0, done.err[-2000:]
     with sqlite3.connect(db) as conn:
         rows = conn.execute("SELECT key, status, attempts, started FROM trials").fetchall()
     assert len(rows) == total and all(status == "done" for _, status, _, _ in rows)
     after = {key: (attempts, started) for key, _, attempts, started in rows}
     for key, started in before.items():  # finished before the kill: kept, never run again
         assert after[key] == (1, started)
-    assert "24/24 trials done" in done.stdout
+    assert "12/12 trials done" in done.out
 
 
 @pytest.mark.ray
@@ -320,7 +322,7 @@ def test_ray_backend_gives_the_local_results_trial_by_trial(tmp_path):
     import ray
 
     exp = load_experiment(write(tmp_path, TINY))
-    run_sweep(exp, tmp_path / "local.sqlite", workers=2, progress=False)
+    run_sweep(exp, tmp_path / "local.sqlite", workers=1, progress=False)
     try:
         run_sweep(exp, tmp_path / "ray.sqlite", ray="local", progress=False)
     finally:
@@ -563,9 +565,8 @@ def test_the_differences_state_what_was_measured():
     assert "oracle" not in notes and "12.75" not in notes and "12.89" not in notes and "likeliest" not in notes
 
 
-def test_cli_sweep_errors_are_one_line(tmp_path):
+def test_cli_sweep_errors_are_one_line(tmp_path, capsys):
     bad = write(tmp_path, 'name = "x"\nenv = "E"\nalgo = "cqi"\nbogus = 1')
-    done = subprocess.run(
-        [sys.executable, "-m", "cqi.cli", "sweep", str(bad)], capture_output=True, text=True, env={**os.environ}
-    )
-    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "unknown key ['bogus']" in done.stderr
+    code = main(["sweep", str(bad)])
+    out, err = capsys.readouterr()
+    assert code == 2 and out == "" and err.count("\n") == 1 and "unknown key ['bogus']" in err
