@@ -268,7 +268,7 @@ def test_a_named_pipe_as_preset_file_is_refused_without_blocking(tmp_path):
     assert done.stderr == f"cqi: error: --preset: the preset file {fifo} is a named pipe (FIFO), not a regular file\n"
 
 
-def test_preset_files_nested_too_deep_too_large_or_not_text_are_one_line(tmp_path):
+def test_preset_files_nested_too_deep_too_large_or_not_text_are_one_line(tmp_path, capsys):
     deep = tmp_path / "deep.toml"
     deep.write_text('[p]\nenv = "CartPole-v1"\n[p.params]\nx = ' + "[" * 5000 + "]" * 5000 + "\n")
     with pytest.raises(ValueError, match="nests values deeper than its parser reads"):
@@ -289,8 +289,10 @@ def test_preset_files_nested_too_deep_too_large_or_not_text_are_one_line(tmp_pat
     digits.write_text('[p]\nenv = "CartPole-v1"\ntrain_steps = ' + "9" * 5000 + "\n")
     with pytest.raises(ValueError, match="is not valid TOML"):
         preset_for("CartPole-v1", name=str(digits))
-    done = run_train("--env", "CartPole-v1", "--preset", str(deep), "--out", str(tmp_path / "r"))
-    assert done.returncode == 2 and done.stderr.count("\n") == 1 and "RecursionError" not in done.stderr
+    capsys.readouterr()
+    code = main(["train", "--env", "CartPole-v1", "--preset", str(deep), "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err  # (the parsing above already ran in this process: nothing that could hang)
+    assert code == 2 and err.count("\n") == 1 and "RecursionError" not in err and err.startswith("cqi: error: ")
 
 
 def test_a_file_that_is_not_a_preset_file_is_named_as_such(tmp_path, monkeypatch, capsys):
