@@ -35,12 +35,11 @@ def test_plain_python_gives_bit_identical_training():
     assert len(plain.stdout.splitlines()) == 2 and all(int(line.split()[0]) > 1 for line in plain.stdout.splitlines())
 
 
-# The core tests, in shards of about equal plain-Python time, so that a parallel run (pytest -n)
-# spreads them over its workers.
+# The core tests, in two shards of about equal plain-Python time (one interpreter each), so that a
+# parallel run (pytest -n, two workers) spreads them over its workers.
 SHARDS = (
-    ("test_checkpoints.py", "test_api.py", "test_layout.py"),
-    ("test_cqi_learning.py", "test_cqi_options.py", "test_pyeatt.py"),
-    ("test_distill.py", "test_defects.py", "test_export.py", "test_io_fuzz.py", "test_robotnav.py",
+    ("test_checkpoints.py", "test_api.py", "test_layout.py", "test_cqi_learning.py", "test_cqi_options.py"),
+    ("test_pyeatt.py", "test_distill.py", "test_defects.py", "test_export.py", "test_io_fuzz.py", "test_robotnav.py",
      "test_cqi_rules.py"),
 )  # fmt: skip
 

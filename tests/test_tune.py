@@ -875,7 +875,12 @@ def test_a_trial_killed_before_its_first_heartbeat_is_failed_too(tmp_path):
     storage.record_heartbeat(beating)
     optuna.storages.fail_stale_trials(study)
     assert storage.get_trial(silent).state.name == "RUNNING"  # within the grace period: alive
-    time.sleep(4.5)
+    with contextlib.closing(sqlite3.connect(tmp_path / "h.db")) as db, db:  # 4.5 s later, for the silent trial
+        db.execute(
+            "UPDATE trials SET datetime_start = strftime('%Y-%m-%d %H:%M:%f', datetime_start, '-4.5 seconds') "
+            "WHERE trial_id = ?",
+            (silent,),
+        )
     storage.record_heartbeat(beating)  # (still beating)
     optuna.storages.fail_stale_trials(study)
     assert storage.get_trial(silent).state.name == "FAIL" and storage.get_trial(beating).state.name == "RUNNING"
