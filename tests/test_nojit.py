@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import numba
 import pytest
 
 HERE = Path(__file__).parent
@@ -30,8 +33,11 @@ def no_jit_env() -> dict[str, str]:
 def test_plain_python_gives_bit_identical_training():
     script = TRAIN.format(tests=str(HERE))
     plain = subprocess.run([sys.executable, "-c", script], env=no_jit_env(), capture_output=True, text=True, check=True)
-    compiled = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
-    assert plain.stdout == compiled.stdout
+    compiled = io.StringIO()  # the same script compiled: in this process (its kernels are this process's)
+    with contextlib.redirect_stdout(compiled):
+        exec(compile(script, "<train>", "exec"), {"__name__": "train"})
+    assert not numba.config.DISABLE_JIT  # (this side compiled)
+    assert plain.stdout == compiled.getvalue()
     assert len(plain.stdout.splitlines()) == 2 and all(int(line.split()[0]) > 1 for line in plain.stdout.splitlines())
 
 
