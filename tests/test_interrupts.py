@@ -200,7 +200,7 @@ def test_ctrl_c_during_reproduce_then_resume(tmp_path, capsys):
     assert not (out / "report.md").exists()
     before = {k: v for k, v in rows(db).items() if v[0] == "done"}
     assert len(before) >= 5
-    again = rerun(command, capsys)  # the same command again (in this process)
+    again = rerun([*command, "--workers", "1"], capsys)  # the command again, in this process, one worker
     assert again.returncode == 0, again.stderr[-3000:]
     assert (out / "report.md").exists()
     after = rows(db)
