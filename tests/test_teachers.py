@@ -120,7 +120,7 @@ def dqn_file(tmp_path_factory):
     from stable_baselines3 import DQN
 
     model = DQN("MlpPolicy", gym.make("CartPole-v1"), learning_starts=200, buffer_size=2_000, seed=0, device="cpu")
-    model.learn(1_500)
+    model.learn(400)  # 200 steps of learning: the distillation needs its Q-values, not a good teacher
     path = tmp_path_factory.mktemp("sb3") / "dqn.zip"
     model.save(path)
     return path
