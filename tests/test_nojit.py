@@ -70,10 +70,13 @@ def test_core_tests_pass_without_jit(shard):
               "test_export.py::test_cqi_show_imports_only_what_it_needs",
               "test_export.py::test_each_command_parses_its_own_flags_when_only_its_module_is_loaded",
               "test_export.py::test_the_modules_the_readme_names_are_reached_from_cqi"]  # fmt: skip
-    deselect = [arg for name in volume if name.split("::")[0] in shard for arg in ("--deselect", str(HERE / name))]
+    # (--deselect takes node ids, relative to the root folder: an absolute path deselected nothing)
+    root = HERE.parent
+    deselect = [arg for name in volume if name.split("::")[0] in shard for arg in ("--deselect", f"{HERE.name}/{name}")]
     files = [str(HERE / name) for name in shard]
+    options = ["-q", "-m", "core", "-p", "no:cacheprovider", "--rootdir", str(root), *deselect]
     done = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-m", "core", "-p", "no:cacheprovider", *deselect, *files],
+        [sys.executable, "-m", "pytest", *options, *files],
         env=no_jit_env(),
         capture_output=True,
         text=True,
