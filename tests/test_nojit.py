@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import numba
 import pytest
 
 HERE = Path(__file__).parent
@@ -30,17 +33,19 @@ def no_jit_env() -> dict[str, str]:
 def test_plain_python_gives_bit_identical_training():
     script = TRAIN.format(tests=str(HERE))
     plain = subprocess.run([sys.executable, "-c", script], env=no_jit_env(), capture_output=True, text=True, check=True)
-    compiled = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True)
-    assert plain.stdout == compiled.stdout
+    compiled = io.StringIO()  # the same script compiled: in this process (its kernels are this process's)
+    with contextlib.redirect_stdout(compiled):
+        exec(compile(script, "<train>", "exec"), {"__name__": "train"})
+    assert not numba.config.DISABLE_JIT  # (this side compiled)
+    assert plain.stdout == compiled.getvalue()
     assert len(plain.stdout.splitlines()) == 2 and all(int(line.split()[0]) > 1 for line in plain.stdout.splitlines())
 
 
-# The core tests, in shards of about equal plain-Python time, so that a parallel run (pytest -n)
-# spreads them over its workers.
+# The core tests, in two shards of about equal plain-Python time (one interpreter each), so that a
+# parallel run (pytest -n, two workers) spreads them over its workers.
 SHARDS = (
-    ("test_checkpoints.py", "test_api.py", "test_layout.py"),
-    ("test_cqi_learning.py", "test_cqi_options.py", "test_pyeatt.py"),
-    ("test_distill.py", "test_defects.py", "test_export.py", "test_io_fuzz.py", "test_robotnav.py",
+    ("test_checkpoints.py", "test_api.py", "test_layout.py", "test_cqi_learning.py", "test_cqi_options.py"),
+    ("test_pyeatt.py", "test_distill.py", "test_defects.py", "test_export.py", "test_io_fuzz.py", "test_robotnav.py",
      "test_cqi_rules.py"),
 )  # fmt: skip
 
@@ -57,13 +62,21 @@ def test_core_tests_pass_without_jit(shard):
     if os.environ.get("NUMBA_DISABLE_JIT") == "1":
         return  # already the plain-Python run
     # Two core tests are volume, not kernels: a 100,000-step keep-best run (its kernels are the
-    # training loop's, run here by the other tests) and a timing of the loader against the parser.
+    # training loop's, run here by the other tests) and a 20,000-deep chain loaded (its checks run on the
+    # other tests' small trees). Three start a fresh interpreter to see which modules a command
+    # imports: no kernel runs there, and they ran in the compiled run.
     volume = ["test_distill.py::test_keep_best_as_a_callback_returns_a_tree_seen_in_training",
-              "test_io_fuzz.py::test_checking_a_100000_deep_chain_costs_less_than_parsing_it"]  # fmt: skip
-    deselect = [arg for name in volume if name.split("::")[0] in shard for arg in ("--deselect", str(HERE / name))]
+              "test_io_fuzz.py::test_a_deep_chain_is_checked_and_loaded_as_it_was_saved",
+              "test_export.py::test_cqi_show_imports_only_what_it_needs",
+              "test_export.py::test_each_command_parses_its_own_flags_when_only_its_module_is_loaded",
+              "test_export.py::test_the_modules_the_readme_names_are_reached_from_cqi"]  # fmt: skip
+    # (--deselect takes node ids, relative to the root folder: an absolute path deselected nothing)
+    root = HERE.parent
+    deselect = [arg for name in volume if name.split("::")[0] in shard for arg in ("--deselect", f"{HERE.name}/{name}")]
     files = [str(HERE / name) for name in shard]
+    options = ["-q", "-m", "core", "-p", "no:cacheprovider", "--rootdir", str(root), *deselect]
     done = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-m", "core", "-p", "no:cacheprovider", *deselect, *files],
+        [sys.executable, "-m", "pytest", *options, *files],
         env=no_jit_env(),
         capture_output=True,
         text=True,
