@@ -203,6 +203,17 @@ def kill_when(
     raise AssertionError(f"never saw {what}")
 
 
+def long_dead(db: str, numbers: list[int], seconds: float = 4.5) -> None:
+    """Move the start and the heartbeats of the trials ``numbers`` (of a killed process) back
+    ``seconds``, as if the kill were that long ago: past the grace period (4 x ``--heartbeat``)
+    Optuna's own check fails them as stale, without the test waiting the 4 s out."""
+    shift = f"strftime('%Y-%m-%d %H:%M:%f', {{}}, '-{seconds} seconds')"
+    ids = f"SELECT trial_id FROM trials WHERE number IN ({','.join(map(str, numbers))})"
+    with contextlib.closing(sqlite3.connect(db.removeprefix("sqlite:///"))) as con, con:
+        con.execute(f"UPDATE trials SET datetime_start = {shift.format('datetime_start')} WHERE trial_id IN ({ids})")
+        con.execute(f"UPDATE trial_heartbeats SET heartbeat = {shift.format('heartbeat')} WHERE trial_id IN ({ids})")
+
+
 def test_resume_after_kill_9_mid_trial(tmp_path, monkeypatch, capsys):
     db = f"sqlite:///{tmp_path}/k.db"
     args = [*TINY, "--seeds", "3", "--steps", "300000", "--trials", "4", "--storage", db, "--study", "k"]
@@ -218,6 +229,7 @@ def test_resume_after_kill_9_mid_trial(tmp_path, monkeypatch, capsys):
     assert killed == [n for n, s, *_ in seen if s == "RUNNING"]  # the trial seen halfway is the one killed
     kept = {t.number: t.values for t in complete(before)}
     assert killed and len(kept) >= 2
+    long_dead(db, killed)
     monkeypatch.chdir(tmp_path)
     assert main(["tune", *args]) == 0, capsys.readouterr().err  # the same command again (in this process)
     after = load(db, "k")
@@ -279,6 +291,7 @@ def test_a_trial_killed_before_its_configuration_is_recorded_is_not_retried_with
     seen = kill_when(slowed, db, "w", wanted, f"a trial killed {window}")
     killed = [n for n, s, *_ in seen if s == "RUNNING"]
     assert len(killed) == 1 and not any(recorded for n, _, _, _, recorded in seen if n in killed)
+    long_dead(db, killed)
     monkeypatch.chdir(tmp_path)
     assert main(["tune", *args]) == 0, capsys.readouterr().err  # the command again, unslowed (in this process)
     study = load(db, "w")
