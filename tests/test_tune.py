@@ -250,7 +250,7 @@ SLOW = {
         "real = tune_space.Dim.suggest\n"
         "def slow(self, trial, name):\n"
         "    value = real(self, trial, name)\n"
-        "    time.sleep(0.3)  # Optuna has stored this parameter; the next is not drawn yet\n"
+        "    time.sleep(0.1)  # Optuna has stored this parameter; the next is not drawn yet\n"
         "    return value\n"
         "tune_space.Dim.suggest = slow\n"
     ),
@@ -258,7 +258,7 @@ SLOW = {
         "from cqi.experiments import tune\n"
         "real = tune.Quota.wait\n"
         "def slow(self, study, trial):\n"
-        "    time.sleep(2.0)  # the trial is RUNNING and has drawn nothing yet\n"
+        "    time.sleep(0.5)  # the trial is RUNNING and has drawn nothing yet\n"
         "    return real(self, study, trial)\n"
         "tune.Quota.wait = slow\n"
     ),
