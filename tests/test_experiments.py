@@ -318,13 +318,18 @@ def test_killed_sweep_resumes_without_repeating_or_losing_trials(tmp_path, capsy
 
 @pytest.mark.ray
 def test_ray_backend_gives_the_local_results_trial_by_trial(tmp_path):
+    """Also, in the same local Ray session (its start takes seconds): test_hardening's check
+    that a learner put in Ray's object store comes back unchanged after a task trained it."""
     pytest.importorskip("ray")
     import ray
+
+    from test_hardening import check_a_ray_round_trip_leaves_the_stored_learner_unchanged
 
     exp = load_experiment(write(tmp_path, TINY))
     run_sweep(exp, tmp_path / "local.sqlite", workers=1, progress=False)
     try:
-        run_sweep(exp, tmp_path / "ray.sqlite", ray="local", progress=False)
+        run_sweep(exp, tmp_path / "ray.sqlite", ray="local", progress=False)  # starts Ray itself
+        check_a_ray_round_trip_leaves_the_stored_learner_unchanged(ray)
     finally:
         ray.shutdown()
     with ResultsStore(tmp_path / "local.sqlite") as a, ResultsStore(tmp_path / "ray.sqlite") as b:

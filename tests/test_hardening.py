@@ -75,28 +75,25 @@ def test_unpickled_read_only_buffers_are_copied():
     assert [bytes(v) for v in views] == frozen
 
 
-@pytest.mark.ray
-def test_a_ray_round_trip_leaves_the_stored_learner_unchanged():
-    ray = pytest.importorskip("ray")
-    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, ignore_reinit_error=True)
-    try:
-        env = gym.make("cqi/RobotNavA-v0")
-        agent = cqi.CQI(env.observation_space, env.action_space, **HP).learn(env, 10_000)
-        ref = ray.put(agent)
+def check_a_ray_round_trip_leaves_the_stored_learner_unchanged(ray) -> None:
+    """A learner put in Ray's object store comes back unchanged after a task trained it. Run by
+    test_experiments' Ray test in the local Ray session its sweep started (a Ray takes seconds to
+    start: one session for both checks)."""
+    env = gym.make("cqi/RobotNavA-v0")
+    agent = cqi.CQI(env.observation_space, env.action_space, **HP).learn(env, 10_000)
+    ref = ray.put(agent)
 
-        @ray.remote
-        def train(a: cqi.CQI) -> cqi.CQI:
-            return a.learn(gym.make("cqi/RobotNavA-v0"), 20_000)
+    @ray.remote(num_cpus=1)
+    def train(a: cqi.CQI) -> cqi.CQI:
+        return a.learn(gym.make("cqi/RobotNavA-v0"), 20_000)
 
-        trained = ray.get(train.remote(ref))
-        again = ray.get(ref)
-        assert state(again) == state(agent)
-        assert trained.num_timesteps == 30_000 and again.num_timesteps == 10_000
-        expected = cqi.CQI(env.observation_space, env.action_space, **HP).learn(env, 10_000)
-        expected.learn(gym.make("cqi/RobotNavA-v0"), 20_000)
-        assert state(trained) == state(expected)
-    finally:
-        ray.shutdown()
+    trained = ray.get(train.remote(ref))
+    again = ray.get(ref)
+    assert state(again) == state(agent)
+    assert trained.num_timesteps == 30_000 and again.num_timesteps == 10_000
+    expected = cqi.CQI(env.observation_space, env.action_space, **HP).learn(env, 10_000)
+    expected.learn(gym.make("cqi/RobotNavA-v0"), 20_000)
+    assert state(trained) == state(expected)
 
 
 # -- 3. a checkpoint that warms up with a grown tree is refused -------------------------------------
