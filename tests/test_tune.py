@@ -350,15 +350,15 @@ def test_two_processes_on_one_storage_complete_exactly_the_asked_trials(tmp_path
 
 
 def test_jobs_two_processes_of_one_command(tmp_path, capsys):
-    # Trials of about a second each, so the second process (a fresh interpreter) is up before
-    # the first could have run them all.
-    code, db = tune(tmp_path, "j", "--jobs", "2", "--steps", "1500000", trials=6)
+    # Trials of about a second each (two spawned interpreters, started together), so neither
+    # process could run three of them before the other has its first.
+    code, db = tune(tmp_path, "j", "--jobs", "2", "--steps", "600000", trials=4)
     assert code == 0, capsys.readouterr()
     study = load(db, "j")
     done = complete(study)
-    assert len(done) == 6
+    assert len(done) == 4
     assert len({t.user_attrs["worker"] for t in done}) == 2
-    assert len({tuple(sorted(t.params.items())) for t in done}) == 6
+    assert len({tuple(sorted(t.params.items())) for t in done}) == 4
 
 
 def test_ctrl_c_fails_the_running_trial_and_queues_it_again(tmp_path):
