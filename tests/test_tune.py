@@ -127,17 +127,17 @@ def test_a_trial_is_a_pure_function_of_what_it_is(tmp_path, capsys):
 
 
 def test_same_sampler_seed_same_trials(tmp_path, capsys):
-    def trials(name: str, seed: str) -> list[tuple]:
-        code, db = tune(tmp_path, name, "--sampler-seed", seed, "--startup-trials", "3", trials=4)  # 1 by TPE
+    def trials(name: str, seed: str, n: int = 4) -> list[tuple]:
+        code, db = tune(tmp_path, name, "--sampler-seed", seed, "--startup-trials", "3", trials=n)  # 4: 1 by TPE
         assert code == 0
         return [
             (t.number, t.params, t.values, [(s["reward"], s["nodes"]) for s in t.user_attrs["seeds"]])
             for t in load(db, name).trials
         ]
 
-    first, second, other = trials("a", "7"), trials("b", "7"), trials("c", "8")
+    first, second, other = trials("a", "7"), trials("b", "7"), trials("c", "8", n=2)
     assert first == second
-    assert [t[1] for t in first] != [t[1] for t in other]
+    assert [t[1] for t in first[:2]] != [t[1] for t in other]  # another seed, other draws
 
 
 # -- resuming and sharing ------------------------------------------------------------------------
