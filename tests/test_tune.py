@@ -127,17 +127,17 @@ def test_a_trial_is_a_pure_function_of_what_it_is(tmp_path, capsys):
 
 
 def test_same_sampler_seed_same_trials(tmp_path, capsys):
-    def trials(name: str, seed: str) -> list[tuple]:
-        code, db = tune(tmp_path, name, "--sampler-seed", seed, "--startup-trials", "3", trials=4)  # 1 by TPE
+    def trials(name: str, seed: str, n: int = 4) -> list[tuple]:
+        code, db = tune(tmp_path, name, "--sampler-seed", seed, "--startup-trials", "3", trials=n)  # 4: 1 by TPE
         assert code == 0
         return [
             (t.number, t.params, t.values, [(s["reward"], s["nodes"]) for s in t.user_attrs["seeds"]])
             for t in load(db, name).trials
         ]
 
-    first, second, other = trials("a", "7"), trials("b", "7"), trials("c", "8")
+    first, second, other = trials("a", "7"), trials("b", "7"), trials("c", "8", n=2)
     assert first == second
-    assert [t[1] for t in first] != [t[1] for t in other]
+    assert [t[1] for t in first[:2]] != [t[1] for t in other]  # another seed, other draws
 
 
 # -- resuming and sharing ------------------------------------------------------------------------
@@ -203,6 +203,17 @@ def kill_when(
     raise AssertionError(f"never saw {what}")
 
 
+def long_dead(db: str, numbers: list[int], seconds: float = 4.5) -> None:
+    """Move the start and the heartbeats of the trials ``numbers`` (of a killed process) back
+    ``seconds``, as if the kill were that long ago: past the grace period (4 x ``--heartbeat``)
+    Optuna's own check fails them as stale, without the test waiting the 4 s out."""
+    shift = f"strftime('%Y-%m-%d %H:%M:%f', {{}}, '-{seconds} seconds')"
+    ids = f"SELECT trial_id FROM trials WHERE number IN ({','.join(map(str, numbers))})"
+    with contextlib.closing(sqlite3.connect(db.removeprefix("sqlite:///"))) as con, con:
+        con.execute(f"UPDATE trials SET datetime_start = {shift.format('datetime_start')} WHERE trial_id IN ({ids})")
+        con.execute(f"UPDATE trial_heartbeats SET heartbeat = {shift.format('heartbeat')} WHERE trial_id IN ({ids})")
+
+
 def test_resume_after_kill_9_mid_trial(tmp_path, monkeypatch, capsys):
     db = f"sqlite:///{tmp_path}/k.db"
     args = [*TINY, "--seeds", "3", "--steps", "300000", "--trials", "4", "--storage", db, "--study", "k"]
@@ -218,6 +229,7 @@ def test_resume_after_kill_9_mid_trial(tmp_path, monkeypatch, capsys):
     assert killed == [n for n, s, *_ in seen if s == "RUNNING"]  # the trial seen halfway is the one killed
     kept = {t.number: t.values for t in complete(before)}
     assert killed and len(kept) >= 2
+    long_dead(db, killed)
     monkeypatch.chdir(tmp_path)
     assert main(["tune", *args]) == 0, capsys.readouterr().err  # the same command again (in this process)
     after = load(db, "k")
@@ -238,7 +250,7 @@ SLOW = {
         "real = tune_space.Dim.suggest\n"
         "def slow(self, trial, name):\n"
         "    value = real(self, trial, name)\n"
-        "    time.sleep(0.3)  # Optuna has stored this parameter; the next is not drawn yet\n"
+        "    time.sleep(0.1)  # Optuna has stored this parameter; the next is not drawn yet\n"
         "    return value\n"
         "tune_space.Dim.suggest = slow\n"
     ),
@@ -246,7 +258,7 @@ SLOW = {
         "from cqi.experiments import tune\n"
         "real = tune.Quota.wait\n"
         "def slow(self, study, trial):\n"
-        "    time.sleep(2.0)  # the trial is RUNNING and has drawn nothing yet\n"
+        "    time.sleep(0.5)  # the trial is RUNNING and has drawn nothing yet\n"
         "    return real(self, study, trial)\n"
         "tune.Quota.wait = slow\n"
     ),
@@ -279,6 +291,7 @@ def test_a_trial_killed_before_its_configuration_is_recorded_is_not_retried_with
     seen = kill_when(slowed, db, "w", wanted, f"a trial killed {window}")
     killed = [n for n, s, *_ in seen if s == "RUNNING"]
     assert len(killed) == 1 and not any(recorded for n, _, _, _, recorded in seen if n in killed)
+    long_dead(db, killed)
     monkeypatch.chdir(tmp_path)
     assert main(["tune", *args]) == 0, capsys.readouterr().err  # the command again, unslowed (in this process)
     study = load(db, "w")
@@ -337,15 +350,15 @@ def test_two_processes_on_one_storage_complete_exactly_the_asked_trials(tmp_path
 
 
 def test_jobs_two_processes_of_one_command(tmp_path, capsys):
-    # Trials of about a second each, so the second process (a fresh interpreter) is up before
-    # the first could have run them all.
-    code, db = tune(tmp_path, "j", "--jobs", "2", "--steps", "1500000", trials=6)
+    # Trials of about a second each (two spawned interpreters, started together), so neither
+    # process could run three of them before the other has its first.
+    code, db = tune(tmp_path, "j", "--jobs", "2", "--steps", "600000", trials=4)
     assert code == 0, capsys.readouterr()
     study = load(db, "j")
     done = complete(study)
-    assert len(done) == 6
+    assert len(done) == 4
     assert len({t.user_attrs["worker"] for t in done}) == 2
-    assert len({tuple(sorted(t.params.items())) for t in done}) == 6
+    assert len({tuple(sorted(t.params.items())) for t in done}) == 4
 
 
 def test_ctrl_c_fails_the_running_trial_and_queues_it_again(tmp_path):
