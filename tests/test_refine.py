@@ -106,9 +106,10 @@ def test_a_tree_larger_than_max_nodes_is_cut_to_fit():
 def test_same_seed_same_refined_tree_and_parallel_restarts_change_nothing():
     out = cqi.train("CartPole-v1", seed=3, steps=100_000, restarts=1, distill_leaves=0, refine_nodes=0)
     env = gym.make("CartPole-v1")
-    kw = dict(max_nodes=7, seed=11, max_trees=1_500, search_episodes=40, validation_episodes=40)
+    kw = dict(max_nodes=7, seed=11, max_trees=500, search_episodes=40, validation_episodes=40)
     a, b = refine(out.policy, env, **kw), refine(out.policy, env, **kw)
     assert a.policy == b.policy and [m.to_dict() for m in a.moves] == [m.to_dict() for m in b.moves]
+    assert a.moves and a.after > a.before  # the budget allows moves: not two unchanged trees compared
     serial = refine_restarts(out.policy, env, restarts=2, workers=1, **kw)
     apart = refine_restarts(out.policy, env, restarts=2, workers=2, **kw)
     assert serial.policy == apart.policy and serial.restart == apart.restart
