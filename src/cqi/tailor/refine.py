@@ -540,8 +540,8 @@ class Search:
                 merged.append(row)
             actions[f.paths[i]] = index[row]
         new = np.array(merged, dtype=np.float64)
-        scale = np.where(self.base.high > self.base.low, self.base.high - self.base.low, 1.0)
-        nearest = np.argmin((((new[:, None, :] - old[None, :, :]) / scale) ** 2).sum(axis=2), axis=1)
+        b = self.base
+        nearest = ActionSet(old, b.low, b.high, b.shape, b.dtype).nearest(new)
         q = {f.paths[i]: tuple(f.q[i][nearest].tolist()) for i in leaves}
         self.shape = shapes.with_actions(self.shape, actions, q)
         self.table = new if len(new) > self.base.n else None
