@@ -59,8 +59,8 @@ def test_derived_rules_by_hand():
     assert p.params["split_threshold_max"] == pytest.approx(THRESHOLD_SHARE * 100)
     assert p.params["split_cost"] == pytest.approx(COST_SHARE * 100)
     assert p.params["candidates"] == "data"
-    # every step in Python: max(300_000, 300 H) steps, judged on max(10_000, 20 H), no refinement
-    assert p.train_steps == 300_000 and p.procedure["select_steps"] == 10_000
+    # every step in Python: max(1M, 1000 H) steps, judged on max(10_000, 20 H), no refinement
+    assert p.train_steps == 1_000_000 and p.procedure["select_steps"] == 10_000
     assert "refine_nodes" not in p.procedure
     # compiled dynamics: 1M steps, judged on max(10_000, 100 H), refined within 15 nodes
     c = derived_preset("CartPole-v1", seed=0)

@@ -128,7 +128,7 @@ examples:
   cqi distill --teacher dqn_cartpole.zip --teacher-algo dqn --env CartPole-v1 --max-leaves 4 --out student
   cqi distill --teacher mycontrollers:balance --env CartPole-v1 --max-leaves 4 --out student
   cqi distill --teacher gymnasium:lunar_lander.heuristic --env LunarLander-v3 --max-leaves 16 \\
-      --refine-nodes 31 --refine-seconds 300 --out lander
+      --states 100000 --rounds 8 --refine-nodes 31 --refine-trees 3000 --out lander
 """
 
 

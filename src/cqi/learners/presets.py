@@ -29,10 +29,11 @@ rules stated below, instead of the paper's RobotNav constants:
   steps each, judged on ``max(10_000, 100 * H)`` steps (about 100 episodes: fewer picked a worse
   tree in measurements on CartPole and Acrobot, docs/control_suite), then refined by return
   within 15 nodes (:mod:`cqi.tailor.refine`) for up to 20,000 trees on 200 episodes. On any other
-  (every step in Python): ``max(300_000, 300 * H)`` steps each, the restarts in parallel, judged
-  on ``max(10_000, 20 * H)`` steps, and no refinement (in a 200-step environment the best trees
-  of 1M steps were mostly there by 300,000; a refinement within 15 nodes of 300 trees on 30
-  Python episodes lost return there, benchmarks/python_env.py).
+  (every step in Python): as many steps, the restarts in parallel (one process each, up to the
+  cores), judged on ``max(10_000, 20 * H)`` steps, and no refinement. Fewer steps lost return on
+  a 200-step Python environment (``benchmarks/python_env.py``, 4 restarts each, choice seeds 4-7:
+  300,000 steps -90.0, 450,000 -69.5, 600,000 -65.6, 1M -59.2), and so did a refinement within
+  15 nodes of 300 trees on 30 Python episodes.
   Both within the bounds every run has (:data:`MAX_STEPS`, :data:`MAX_EVAL_STEPS`).
 
 Every size a preset, a flag or ``cqi.train(...)`` sets is bounded, by one rule
@@ -402,12 +403,11 @@ def derived_preset(env_id: str, algo: str = "cqi", *, seed: int = 0, env_kwargs:
     scale = float(np.mean(np.abs(rewards))) or 1.0
     value_scale = scale * looks
     note = f"horizon {h}, mean |reward| {scale:.3g} over {PROBE_STEPS} random steps"
+    steps = min(max(1_000_000, 1_000 * h), MAX_STEPS)
     if compiled:  # training and judging cost tens of nanoseconds a step: judge on 100 episodes, refine long
-        steps = min(max(1_000_000, 1_000 * h), MAX_STEPS)
         judged = min(max(10_000, 100 * h), MAX_EVAL_STEPS)
         procedure = dict(restarts=4, keep_best=True, select_steps=judged, refine_nodes=REFINE_NODES)
-    else:  # every step is Python's: fewer steps (the restarts train in parallel), a short refinement
-        steps = min(max(300_000, 300 * h), MAX_STEPS)
+    else:  # every step is Python's: judged on fewer episodes, no refinement (the restarts train in parallel)
         judged = min(max(10_000, 20 * h), MAX_EVAL_STEPS)
         procedure = dict(restarts=4, keep_best=True, select_steps=judged)
     schedule = {"epsilon_start": 1.0, "epsilon_end": 0.05, "epsilon_fraction": 0.1}
