@@ -8,6 +8,7 @@ and its workers. So each command runs in a session of its own and the signal goe
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -439,3 +440,60 @@ def test_ctrl_c_at_every_point_of_an_atomic_write_leaves_the_old_file_and_no_tem
         if calls[0] < point:
             break
     assert results[-1] == "done" and results.count("interrupted") >= 4
+
+
+DRIVER = """
+import time
+from cqi.core.processes import run_jobs
+if __name__ == "__main__":
+    run_jobs(time.sleep, [(120,), (120,)], 2)
+"""
+
+
+def live_children(pid: int) -> list[int]:
+    """Processes whose parent is ``pid`` and that are not zombies (from /proc)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            state, ppid = stat.rsplit(")", 1)[1].split()[:2]
+            if int(ppid) == pid and state != "Z":
+                found.append(int(entry.name))
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        return (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_workers_end_when_their_driver_is_killed(tmp_path, sig):
+    """A driver ended by SIGTERM or SIGKILL runs no cleanup: its pool's workers must notice
+    they lost their parent and end, not stay behind (idle, or finishing their jobs)."""
+    script = tmp_path / "driver.py"
+    script.write_text(DRIVER)
+    driver = subprocess.Popen([sys.executable, str(script)], cwd=tmp_path, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 60
+        workers: list[int] = []
+        while len(workers) < 2 and time.monotonic() < deadline:  # the pool's two workers (and the resource tracker)
+            time.sleep(0.2)
+            workers = [p for p in live_children(driver.pid) if "spawn_main" in Path(f"/proc/{p}/cmdline").read_text()]
+        assert len(workers) == 2, workers
+        time.sleep(1.0)  # the workers are inside their jobs
+        driver.send_signal(sig)
+        driver.wait(timeout=30)
+        deadline = time.monotonic() + 20
+        while any(alive(p) for p in workers) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not [p for p in workers if alive(p)], "workers outlived their killed driver"
+    finally:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(driver.pid, signal.SIGKILL)

@@ -3,6 +3,8 @@
 Workers are started with SIGINT blocked (:func:`sigint_blocked`) and ignore it from their first
 line on (:func:`worker_setup`), so the terminal's Ctrl-C, which goes to every process of the
 foreground group, acts on the driver alone; the driver then ends the pool (:func:`stop_pool`).
+A driver killed outright cannot: its workers end themselves when they see it gone
+(:func:`watch_parent`).
 """
 
 from __future__ import annotations
@@ -10,9 +12,11 @@ from __future__ import annotations
 import concurrent.futures as cf
 import contextlib
 import multiprocessing
+import os
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable, Iterator
 from typing import Any
 
@@ -33,6 +37,20 @@ def worker_setup() -> None:
     import tqdm
 
     tqdm.tqdm.set_lock(threading.RLock())
+    watch_parent(os.getppid())
+
+
+def watch_parent(parent: int, every: float = 0.5) -> None:
+    """End this process (by a SIGTERM to itself, which a worker's own handler may act on) once
+    ``parent`` is no longer its parent: a driver killed by SIGTERM or SIGKILL runs no cleanup, and
+    its workers would otherwise stay behind, finishing jobs nobody waits for or idle for good."""
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(every)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    threading.Thread(target=watch, name="cqi-parent-watch", daemon=True).start()
 
 
 def stop_pool(pool: cf.ProcessPoolExecutor) -> None:
