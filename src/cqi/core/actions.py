@@ -83,6 +83,10 @@ class ActionSet:
         self.values.flags.writeable = False
         self.bins = bins
 
+    def with_values(self, values: Any) -> ActionSet:
+        """Other actions in the same space (given explicitly: ``bins`` None)."""
+        return ActionSet(values, self.low, self.high, self.shape, self.dtype)
+
     # -- size -------------------------------------------------------------------------------
     @property
     def n(self) -> int:

@@ -404,7 +404,7 @@ class Search:
         a run from a step of half a spread, then, if no candidate it found is kept, one from a
         step of two spreads (farther basins). The best few candidates of a run are offered."""
         f = shapes.flat(self.shape)
-        branch = [i for i in range(f.n_nodes) if f.feature[i] >= 0]
+        branch = f.branches()
         if not branch:
             return False
         rows = shapes.reaching(f, self.states())
@@ -476,7 +476,7 @@ class Search:
         if self.base is None or self.search.epsilon > 0:
             return False
         f = shapes.flat(self.shape)
-        leaves = [i for i in range(f.n_nodes) if f.feature[i] < 0]
+        leaves = f.leaves()
         paths = [f.paths[i] for i in leaves]
         x0 = self.current_table()[f.action[leaves]]  # one row per leaf
         low, high = self.base.low, self.base.high
@@ -529,7 +529,7 @@ class Search:
         assert self.base is not None
         old = self.current_table()
         f = shapes.flat(self.shape)
-        leaves = [i for i in range(f.n_nodes) if f.feature[i] < 0]
+        leaves = f.leaves()
         merged = [tuple(row) for row in self.base.values.tolist()]
         index = {row: k for k, row in enumerate(merged)}
         actions: dict[Path, int] = {}
@@ -540,8 +540,7 @@ class Search:
                 merged.append(row)
             actions[f.paths[i]] = index[row]
         new = np.array(merged, dtype=np.float64)
-        b = self.base
-        nearest = ActionSet(old, b.low, b.high, b.shape, b.dtype).nearest(new)
+        nearest = self.base.with_values(old).nearest(new)
         q = {f.paths[i]: tuple(f.q[i][nearest].tolist()) for i in leaves}
         self.shape = shapes.with_actions(self.shape, actions, q)
         self.table = new if len(new) > self.base.n else None
@@ -552,8 +551,7 @@ class Search:
         """The refined tree's action set: None when its values were not tuned (the given one)."""
         if self.table is None or self.base is None:
             return None
-        b = self.base
-        return ActionSet(self.table, b.low, b.high, b.shape, b.dtype)
+        return self.base.with_values(self.table)
 
     def shrink_to(self, max_nodes: int) -> None:
         """Prune until the tree has at most ``max_nodes`` nodes, each time by the collapse that

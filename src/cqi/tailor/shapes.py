@@ -133,6 +133,12 @@ class Flat:
     def n_nodes(self) -> int:
         return len(self.feature)
 
+    def leaves(self) -> list[int]:
+        return np.flatnonzero(self.feature < 0).tolist()
+
+    def branches(self) -> list[int]:
+        return np.flatnonzero(self.feature >= 0).tolist()
+
 
 def flat(shape: Shape) -> Flat:
     nodes = list(walk(shape))
