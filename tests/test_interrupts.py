@@ -450,19 +450,11 @@ if __name__ == "__main__":
 """
 
 
-def live_children(pid: int) -> list[int]:
-    """Processes whose parent is ``pid`` and that are not zombies (from /proc)."""
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            state, ppid = stat.rsplit(")", 1)[1].split()[:2]
-            if int(ppid) == pid and state != "Z":
-                found.append(int(entry.name))
-    return found
+def cmdline(pid: int) -> bytes:
+    try:
+        return (Path("/proc") / str(pid) / "cmdline").read_bytes()
+    except OSError:
+        return b""
 
 
 def alive(pid: int) -> bool:
@@ -485,7 +477,7 @@ def test_workers_end_when_their_driver_is_killed(tmp_path, sig):
         workers: list[int] = []
         while len(workers) < 2 and time.monotonic() < deadline:  # the pool's two workers (and the resource tracker)
             time.sleep(0.2)
-            workers = [p for p in live_children(driver.pid) if "spawn_main" in Path(f"/proc/{p}/cmdline").read_text()]
+            workers = [p for p in children(driver.pid) if alive(p) and b"spawn_main" in cmdline(p)]
         assert len(workers) == 2, workers
         time.sleep(1.0)  # the workers are inside their jobs
         driver.send_signal(sig)
