@@ -3,8 +3,10 @@
 CQI grows a tree from Q estimates; a user judges it by its return at a size small enough to
 read. :func:`refine` searches the trees near the one it is given, judging every candidate on
 the return of fixed *search* episodes (:class:`cqi.training.judge.Judge`: thousands of
-candidates a second on an environment with compiled dynamics), and keeps a candidate only when
-separate *validation* episodes agree. The moves, tried in turn until a whole round changes
+candidates a second on an environment with compiled dynamics; on one stepped from Python, the
+episodes a candidate plays exactly as the current tree did are replayed, not run:
+:mod:`cqi.tailor.replay`), and keeps a candidate only when separate *validation* episodes agree.
+The moves, tried in turn until a whole round changes
 nothing (or the budget ends):
 
 1. **reward pruning**: a branch collapsed into one leaf (each action tried) when the return does
@@ -51,7 +53,8 @@ from cqi.core.processes import run_jobs
 from cqi.core.seeding import REFINE, REFINE_VALIDATE, env_seed, resolve_seed, stream
 from cqi.policy.tree_policy import TreePolicy
 from cqi.tailor import shapes
-from cqi.tailor.shapes import Branch, Leaf, Path, Shape
+from cqi.tailor.replay import Replay
+from cqi.tailor.shapes import Branch, Flat, Leaf, Path, Shape
 from cqi.training.judge import Judge, remakeable
 from cqi.training.loop import check_env
 
@@ -59,6 +62,7 @@ MOVES = ("prune", "actions", "tests", "thresholds", "values", "split", "regrow")
 QUANTILES = 12  # thresholds tried per feature at a node, at quantiles of the states there
 MAX_SPLITS = 3_000  # the most one-level splits one split move judges (drawn at random when there are more)
 MAX_GROWTHS = 2_000  # the most two-level growths one split move judges, likewise
+STATES = 200_000  # the most observations a search looks at for thresholds
 RACE_EPISODES = 40  # from this many search episodes on, candidates are raced (see Search.search_returns)
 
 
@@ -162,6 +166,7 @@ class Search:
         self.s = self.v = -math.inf
         self._states: tuple[Shape, np.ndarray] | None = None
         self._first: tuple[Shape, np.ndarray] | None = None
+        self.replay = Replay(search) if search.engine == "python" else None
 
     # -- judging ------------------------------------------------------------------------------
     def spend(self, n: int) -> None:
@@ -170,6 +175,15 @@ class Search:
         self.judged += n
         if self.progress is not None:
             self.progress(n)
+
+    def run(self, flats: list[Flat], stop: int, table: np.ndarray | None, start: int = 0) -> np.ndarray:
+        """The returns of ``flats`` (acting from ``table``) on search episodes ``start..stop-1``:
+        judged, or replayed from the current tree's trace where a tree acts as it does
+        (:mod:`cqi.tailor.replay`; the python engine, where episodes are dear)."""
+        if self.replay is None:  # compiled: a whole batch costs little, and runs from the first episode
+            return self.search.judge(flats, stop, table).returns[:, start:]
+        self.replay.trace(shapes.flat(self.shape), self.table)
+        return self.replay.returns(flats, range(start, stop), table)
 
     def search_returns(self, candidates: list[Shape], table: np.ndarray | None = None) -> np.ndarray:
         """Each candidate's mean search return, raced: a candidate clearly worse than the current
@@ -187,7 +201,7 @@ class Search:
         for i in range(0, len(candidates), batch):
             flats = [shapes.flat(c) for c in candidates[i : i + batch]]
             self.spend(len(flats))
-            returns = self.search.judge(flats, first, table).returns
+            returns = self.run(flats, first, table)
             scores = returns.mean(axis=1)
             if first < n:
                 gap = returns - self.returns_first()
@@ -195,13 +209,14 @@ class Search:
                 ahead = np.flatnonzero(bound >= 0.0)
                 scores -= 1e12
                 if len(ahead):
-                    scores[ahead] = self.search.means([flats[k] for k in ahead], table=table)
+                    rest = self.run([flats[k] for k in ahead], n, table, start=first)
+                    scores[ahead] = np.concatenate([returns[ahead], rest], axis=1).mean(axis=1)
             out[i : i + len(flats)] = scores
         return out
 
     def start(self, shape: Shape) -> None:
         self.shape = shape
-        self.s = float(self.search.means([shapes.flat(shape)])[0])
+        self.s = float(self.run([shapes.flat(shape)], self.search.n_episodes, None).mean(axis=1)[0])
         self.v = float(self.validation.means([shapes.flat(shape)])[0])
         self._states = None
 
@@ -210,13 +225,19 @@ class Search:
         if self._first is None or self._first[0] != self.shape:
             n = self.search.n_episodes
             first = n // 4 if n >= RACE_EPISODES else n
-            self._first = (self.shape, self.search.judge([shapes.flat(self.shape)], first, self.table).returns[0])
+            self._first = (self.shape, self.run([shapes.flat(self.shape)], first, self.table)[0])
         return self._first[1]
 
     def states(self) -> np.ndarray:
         """The states the current tree meets on the search episodes."""
         if self._states is None or self._states[0] != self.shape:
-            self._states = (self.shape, self.search.states(shapes.flat(self.shape), table=self.table))
+            states = None
+            if self.replay is not None:  # the trace's, when it kept them all (the first STATES)
+                self.replay.trace(shapes.flat(self.shape), self.table)
+                states = self.replay.first_states(STATES)
+            if states is None:
+                states = self.search.states(shapes.flat(self.shape), limit=STATES, table=self.table)
+            self._states = (self.shape, states)
         return self._states[1]
 
     # -- accepting ----------------------------------------------------------------------------
@@ -563,7 +584,7 @@ class Search:
                 if isinstance(s, Branch)
                 for a in range(self.n_actions)
             ]
-            scores = self.search.means([shapes.flat(c) for c, _ in options], table=self.table)
+            scores = self.run([shapes.flat(c) for c, _ in options], self.search.n_episodes, self.table).mean(axis=1)
             sizes = np.array([shapes.size(c) for c, _ in options])
             k = int(np.lexsort((-sizes, -scores))[0])
             n = shapes.size(self.shape)

@@ -14,6 +14,10 @@ batch of trees at once:
   this process when the environment cannot be made again: one not made by ``gymnasium.make``, or
   wrapped in more than ``make`` adds).
 
+On the python engine a search may also ask for chosen (tree, episode) pairs only
+(:meth:`Judge.returns_of`) and for a tree's observations episode by episode (:meth:`Judge.trace`):
+what :mod:`cqi.tailor.replay` needs to skip the episodes it already knows.
+
 Both give the same returns, bit for bit, on an environment that offers both, and neither depends
 on the number of workers. An episode ends when the environment ends it (termination or its time
 limit) or after ``max_steps`` steps (default: the time limit, else :data:`JUDGE_CAP`, so that a
@@ -23,6 +27,7 @@ tree that loops is judged as bad as it is).
 from __future__ import annotations
 
 import concurrent.futures as cf
+import math
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -217,6 +222,11 @@ class Judge:
         run_episodes(self.env, task, [(0, e) for e in range(self.n_episodes)], self.us, seen, limit)
         return np.array(seen[:limit], dtype=np.float64).reshape(-1, self.env.observation_space.shape[0])
 
+    def action_rows(self, tree: TreePolicy | Any, table: Any = None) -> np.ndarray | None:
+        """The values ``tree``'s leaves' actions index when acting from ``table`` (default: the
+        judge's action set; checked as :meth:`judge` checks it), or None in a Discrete space."""
+        return self._acting(table, pack([tree])).rows
+
     def _acting(self, table: Any, packed: Packed) -> Acting:
         """How the trees act: the judge's own actions, or ``table``'s rows (checked)."""
         if table is None:
@@ -269,13 +279,54 @@ class Judge:
             numba.set_num_threads(previous)
         return Verdict(returns, lengths, success if chain.dynamics.reports_success else None)
 
+    def returns_of(
+        self, trees: Sequence[TreePolicy | Any], pairs: Sequence[tuple[int, int]], table: Any = None
+    ) -> np.ndarray:
+        """The return of each ``(tree, episode)`` pair (indices into ``trees`` and the episodes),
+        and of no other: a search that knows the other pairs' returns
+        (:mod:`cqi.tailor.replay`) runs only these. The python engine only."""
+        if self.engine != "python":
+            raise ValueError("returns_of() is for the python engine; the compiled one judges whole batches")
+        trees = list(trees)
+        if not pairs:
+            return np.zeros(0)
+        packed = pack(trees)
+        jobs = [(int(t), int(e)) for t, e in pairs]
+        for t, e in jobs:
+            if not (0 <= t < packed.n_trees and 0 <= e < self.n_episodes):
+                raise ValueError(f"pair {(t, e)} names no tree of {packed.n_trees} or episode of {self.n_episodes}")
+        return np.array([row[0] for row in self._run(self._task(packed, self._acting(table, packed)), jobs)])
+
+    def trace(
+        self, tree: TreePolicy | Any, table: Any = None, cap: int = 1_000_000
+    ) -> tuple[Verdict, list[np.ndarray | None]]:
+        """One tree on every episode, with the observations it acted on in each (in order); an
+        episode whose observations would take the total past about ``cap`` has None instead
+        (how many are kept depends on ``workers``; the returns do not). The python engine only."""
+        if self.engine != "python":
+            raise ValueError("trace() is for the python engine")
+        check_int("cap", cap, 1)
+        packed = pack([tree])
+        task = self._task(packed, self._acting(table, packed))
+        jobs = [(0, e) for e in range(self.n_episodes)]
+        if self.workers == 1 or not self._remakeable or len(jobs) < 2:
+            rows = trace_episodes(self.env, task, jobs, self.us, cap)
+        else:
+            rows = self._run_in_pool(task, jobs, _worker_trace, cap)
+        returns = np.array([[r[0] for r in rows]])
+        lengths = np.array([[r[1] for r in rows]], dtype=np.int64)
+        ok = [r[2] for r in rows]
+        successes = None if any(s is None for s in ok) else np.array([ok], dtype=np.bool_)
+        return Verdict(returns, lengths, successes), [r[3] for r in rows]
+
+    def _run(self, task: tuple, jobs: list[tuple[int, int]]) -> list[tuple[float, int, bool | None]]:
+        if self.workers == 1 or not self._remakeable or len(jobs) < 2:
+            return run_episodes(self.env, task, jobs, self.us)
+        return self._run_in_pool(task, jobs)
+
     def _judge_python(self, packed: Packed, n: int, acting: Acting) -> Verdict:
         jobs = [(t, e) for t in range(packed.n_trees) for e in range(n)]
-        task = self._task(packed, acting)
-        if self.workers == 1 or not self._remakeable or len(jobs) < 2:
-            rows = run_episodes(self.env, task, jobs, self.us)
-        else:
-            rows = self._run_in_pool(task, jobs)
+        rows = self._run(self._task(packed, acting), jobs)
         shape = (packed.n_trees, n)
         returns, lengths = np.zeros(shape), np.zeros(shape, dtype=np.int64)
         success = np.zeros(shape, dtype=np.int8)
@@ -283,14 +334,18 @@ class Judge:
             returns[t, e], lengths[t, e], success[t, e] = total, steps, -1 if ok is None else ok
         return Verdict(returns, lengths, None if (success < 0).any() else success.astype(np.bool_))
 
-    def _run_in_pool(self, task: tuple, jobs: list[tuple[int, int]]) -> list[tuple[float, int, bool | None]]:
+    def _run_in_pool(self, task: tuple, jobs: list[tuple[int, int]], work: Any = None, cap: int = 0) -> list[Any]:
+        """``jobs`` in blocks over the worker processes: by ``work(task, block)`` (default: their
+        returns), or by ``work(task, block, share)`` with each block's share of ``cap``."""
         if self._pool is None:
             self._pool = process_pool(self.workers, _make_worker_env, (self.env.spec, self.us))
         blocks = np.array_split(np.arange(len(jobs)), min(len(jobs), 4 * self.workers))
+        extra = () if work is None else (max(1, cap // len(blocks)),)
+        work = _worker_episodes if work is None else work
         pool = self._pool
         try:
             with sigint_blocked(), without_main((task, self.env.spec)):  # the workers start at the first submits
-                futures = [pool.submit(_worker_episodes, task, [jobs[i] for i in b]) for b in blocks]
+                futures = [pool.submit(work, task, [jobs[i] for i in b], *extra) for b in blocks]
             rows = [row for f in futures for row in f.result()]
         except BaseException:
             self._pool = None
@@ -358,7 +413,7 @@ def run_episodes(
     jobs: Sequence[tuple[int, int]],
     us: np.ndarray,
     seen: list[np.ndarray] | None = None,
-    limit: int = 0,
+    limit: float = 0,
 ) -> list[tuple[float, int, bool | None]]:
     """``(return, length, success)`` of each (tree, episode) job, stepping ``env`` from Python
     (the same rules as the compiled ``judge_episodes``); with ``seen``, the observations met are
@@ -394,6 +449,22 @@ def run_episodes(
     return out
 
 
+def trace_episodes(
+    env: gym.Env, task: tuple, jobs: Sequence[tuple[int, int]], us: np.ndarray, cap: int
+) -> list[tuple[float, int, bool | None, np.ndarray | None]]:
+    """:func:`run_episodes` that also keeps each episode's observations, as an array of rows
+    (None once the observations kept reach ``cap``)."""
+    out: list[tuple[float, int, bool | None, np.ndarray | None]] = []
+    kept = 0
+    for job in jobs:
+        seen: list[np.ndarray] = []
+        ((total, steps, ok),) = run_episodes(env, task, [job], us, seen, math.inf)
+        states = np.array(seen, dtype=np.float64).reshape(steps, -1) if kept + steps <= cap else None
+        kept += steps if states is not None else 0
+        out.append((total, steps, ok, states))
+    return out
+
+
 _worker: dict[str, Any] = {}  # a judge's worker process: its environment and exploration uniforms
 
 
@@ -403,3 +474,7 @@ def _make_worker_env(spec: Any, us: np.ndarray) -> None:
 
 def _worker_episodes(task: tuple, jobs: list[tuple[int, int]]) -> list[tuple[float, int, bool | None]]:
     return run_episodes(_worker["env"], task, jobs, _worker["us"])
+
+
+def _worker_trace(task: tuple, jobs: list[tuple[int, int]], cap: int) -> list[Any]:
+    return trace_episodes(_worker["env"], task, jobs, _worker["us"], cap)
