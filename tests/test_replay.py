@@ -111,3 +111,19 @@ def test_refining_with_replay_picks_the_trees_the_compiled_judge_picks(workers):
     assert python.policy == compiled.policy
     assert [m.to_dict() for m in python.moves] == [m.to_dict() for m in compiled.moves]
     assert len(compiled.moves) >= 2  # the budget allows moves: not two unchanged trees compared
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_a_trace_is_the_judges_returns_and_states(workers):
+    """Judge.trace: the returns judge() gives and, episode after episode, the states states()
+    gives; past its cap an episode's observations are not kept (None), its return still is."""
+    policy = tree([(2, 0.0, 1, 2), ("leaf", 0), ("leaf", 1)])
+    judge = Judge(gym.make("CartPole-v1"), [7, 8, 9, 10], engine="python", workers=workers)
+    verdict, states = judge.trace(policy)
+    assert np.array_equal(verdict.returns, judge.judge([policy]).returns)
+    assert [len(s) for s in states] == verdict.lengths[0].tolist()
+    assert np.array_equal(np.concatenate(states), judge.states(policy))
+    capped, kept = judge.trace(policy, cap=int(verdict.lengths[0, :2].sum()))
+    assert np.array_equal(capped.returns, verdict.returns)
+    assert kept[-1] is None and all(np.array_equal(a, b) for a, b in zip(kept, states, strict=True) if a is not None)
+    judge.close()
