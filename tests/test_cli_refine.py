@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -42,6 +43,17 @@ def test_refine_prints_before_and_after_and_writes_the_refined_policy(wobbly, tm
     assert cqi.load_policy(tmp_path / "again" / "policy.json") == refined
 
 
+def test_refine_offer_every_reaches_the_search(wobbly, tmp_path):
+    """--offer-every K is refine's offer_every: the same tree as the API gives with it."""
+    argv = ["refine", str(wobbly), "--max-nodes", "5", "--seed", "0", "--episodes", "20", "--max-trees", "150"]
+    assert main([*argv, "--offer-every", "8", "--out", str(tmp_path / "k")]) == 0
+    expected = cqi.refine(cqi.load_policy(wobbly), gym.make("CartPole-v1"), max_nodes=5, seed=0, search_episodes=20,
+                          validation_episodes=20, max_trees=150, offer_every=8)  # fmt: skip
+    assert cqi.load_policy(tmp_path / "k" / "policy.json") == expected.policy
+    assert main([*argv, "--out", str(tmp_path / "all")]) == 0
+    assert cqi.load_policy(tmp_path / "all" / "policy.json") != expected.policy  # the option changed the search
+
+
 @pytest.mark.parametrize(
     ("extra", "message"),
     [
@@ -50,6 +62,7 @@ def test_refine_prints_before_and_after_and_writes_the_refined_policy(wobbly, tm
         (["--max-nodes", "5", "--seconds", "nan"], "argument --seconds: must be a number of seconds > 0"),
         (["--max-nodes", "5", "--env", "MountainCar-v0"], "does not match the policy's"),
         (["--max-nodes", "5", "--restarts", "0"], "argument --restarts: must be >= 1"),
+        (["--max-nodes", "5", "--offer-every", "0"], "argument --offer-every: must be >= 1"),
     ],
 )
 def test_refine_mistakes_are_one_line_and_write_nothing(extra, message, wobbly, tmp_path, capsys):

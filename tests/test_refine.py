@@ -126,6 +126,23 @@ def test_the_python_engine_refines_to_the_same_tree():
     assert python.policy == compiled.policy and python.after == compiled.after
 
 
+def test_offer_every_accepts_from_a_first_batch_before_judging_the_rest():
+    """A tests move on this 5-node tree has about a hundred candidates: judging them all outlasts a
+    budget of 60 trees (no move), while batches of 30 offer the best of each as it comes (one
+    move kept within the budget); the same seed gives the same tree."""
+    given_tree = tree([(3, 0.5, 1, 2), (0, 0.0, 3, 4), ("leaf", 0), ("leaf", 0), ("leaf", 1)])
+    env = gym.make("CartPole-v1")
+    kw = dict(max_nodes=5, seed=3, search_episodes=20, validation_episodes=20, max_trees=60, moves=("tests",))
+    best = refine(given_tree, env, **kw)
+    assert not best.moves and best.trees_judged > 60
+    first = refine(given_tree, env, offer_every=30, **kw)
+    assert [m.kind for m in first.moves] == ["tests"] and first.after > first.before
+    again = refine(given_tree, env, offer_every=30, **kw)
+    assert again.policy == first.policy and again.trees_judged == first.trees_judged
+    with pytest.raises(ValueError, match="offer_every"):
+        refine(given_tree, env, offer_every=0, **kw)
+
+
 def test_refine_uses_no_global_random_state():
     np.random.seed(123)
     state = np.random.get_state()[1].copy()

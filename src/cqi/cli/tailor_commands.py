@@ -74,6 +74,11 @@ def add_refine_command(subparsers: Any) -> None:
         help=f"cut judged episodes after this many steps (0: the environment's limit, else {JUDGE_CAP})",
     )  # fmt: skip
     p.add_argument("--moves", nargs="+", choices=MOVES, default=list(MOVES), help="the moves the search may use")
+    p.add_argument(
+        "--offer-every", type=at_least(1), metavar="K",
+        help="judge a move's candidates K at a time in a random order, keeping the first batch that improves "
+        "(default: judge them all, keep the best)",
+    )  # fmt: skip
     p.add_argument("--restarts", type=at_least(1), default=1, help="independent searches; the best is kept")
     p.add_argument("--workers", type=at_least(1), help="processes (or threads) to judge with (default: one per core)")
     p.add_argument("--ray", metavar="ADDRESS", help="run the restarts as Ray tasks ('auto', an address, 'local')")
@@ -100,6 +105,7 @@ def cmd_refine(args: argparse.Namespace) -> int:
         max_nodes=args.max_nodes, seconds=args.seconds, seed=args.seed, max_trees=args.max_trees,
         search_episodes=args.episodes, validation_episodes=args.episodes, epsilon=args.epsilon,
         max_steps=None if limit else JUDGE_CAP, moves=tuple(args.moves), workers=args.workers,
+        offer_every=args.offer_every,
     )  # fmt: skip
     with tqdm(total=args.max_trees, unit="tree", disable=not args.progress, desc="refine") as bar:
         if args.restarts == 1 and args.ray is None:

@@ -154,8 +154,10 @@ class Search:
         deadline: float,
         max_trees: int | None,
         progress: Callable[[int], None] | None,
+        offer_every: int | None = None,
     ) -> None:
         self.search, self.validation = search, validation
+        self.offer_every = offer_every
         self.n_actions, self.max_nodes, self.rng = n_actions, max_nodes, rng
         self.deadline, self.max_trees, self.progress = deadline, max_trees, progress
         self.base = action_set  # the given tree's actions (a Box action space), kept in every table
@@ -254,6 +256,13 @@ class Search:
         actions the candidates act from, when they are not the current tree's."""
         if not candidates:
             return False
+        every = self.offer_every
+        if scores is None and every is not None and len(candidates) > every:
+            order = self.rng.permutation(len(candidates))
+            return any(
+                self.offer(kind, [candidates[k] for k in order[i : i + every]], None, table)
+                for i in range(0, len(candidates), every)
+            )
         if scores is None:
             scores = self.search_returns([c for c, _ in candidates], table)
         sizes = np.array([shapes.size(c) for c, _ in candidates])
@@ -626,6 +635,7 @@ def refine(
     engine: str = "auto",
     workers: int | None = None,
     progress: Callable[[int], None] | None = None,
+    offer_every: int | None = None,
 ) -> Refinement:
     """``policy`` improved by the return of its episodes on ``env``, with at most ``max_nodes``
     nodes (see the module docstring for the moves and the rule that accepts them).
@@ -639,6 +649,10 @@ def refine(
     changes nothing); ``moves`` picks which moves it may use. ``engine`` and ``workers`` are the
     judge's (:class:`cqi.training.judge.Judge`): compiled on environments with compiled dynamics,
     else episodes spread over processes. ``progress(n)`` hears of every ``n`` trees judged.
+    ``offer_every`` k (opt-in; None: every candidate judged, the best offered): a move with more than k
+    candidates judges them in a random order, k at a time, and offers each batch's best as soon
+    as it is judged, the first accepted ending the move (first improvement: more, smaller steps
+    for the same trees judged, where one move's candidates number thousands).
     """
     if not isinstance(policy, TreePolicy):
         raise TypeError(f"refine needs a TreePolicy, got {type(policy).__name__}")
@@ -655,6 +669,8 @@ def refine(
         raise ValueError(f"unknown moves {unknown}; the moves are {list(MOVES)}")
     seed = resolve_seed(check_seed(seed))
     check_int("restart", restart, 0)
+    if offer_every is not None:
+        check_int("offer_every", offer_every, 1)
     started = time.monotonic()
     validation_seeds, search_seeds, rng = episode_seeds(seed, restart, validation_episodes, search_episodes)
     common = dict(epsilon=epsilon, max_steps=max_steps, engine=engine, workers=workers, action_set=policy.action_set)
@@ -664,8 +680,9 @@ def refine(
     ):
         deadline = started + seconds if seconds is not None else math.inf
         state = Search(
-            search, validation, policy.action_set, policy.n_actions, max_nodes, rng, deadline, max_trees, progress
-        )
+            search, validation, policy.action_set, policy.n_actions, max_nodes, rng, deadline, max_trees, progress,
+            offer_every,
+        )  # fmt: skip
         given = shapes.from_policy(policy.simplify())
         state.start(given)
         search_before, before = state.s, state.v
