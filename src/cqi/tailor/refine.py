@@ -253,7 +253,9 @@ class Search:
         """Accept the best of ``candidates`` that beats the current tree on the search episodes
         (more return, or as much with fewer nodes) and is not worse on validation; the search's
         best few are checked on validation, best first. True if one was accepted. ``table``: the
-        actions the candidates act from, when they are not the current tree's."""
+        actions the candidates act from, when they are not the current tree's. With
+        ``offer_every`` k, more than k candidates (unscored) are offered k at a time in a random
+        order, until one batch gives a move."""
         if not candidates:
             return False
         every = self.offer_every

@@ -185,14 +185,9 @@ class Judge:
         space's bounds (a search that tunes the values judges many tables in one call, each tree
         indexing its own rows; exploration, at ``epsilon > 0``, draws from all of them)."""
         n = self.n_episodes if first is None else check_int("first", first, 1, self.n_episodes)
-        trees = list(trees)
+        trees = self._checked(trees, table)
         if not trees:
             raise ValueError("judge() needs at least one tree")
-        for tree in trees:
-            if isinstance(tree, TreePolicy):
-                check_env(tree, self.env)
-                if table is None and tree.action_set != self.action_set:
-                    raise ValueError("a judge judges trees of one action set: give Judge(..., action_set=...)")
         packed = pack(trees)
         acting = self._acting(table, packed)
         if self.engine == "compiled":
@@ -221,6 +216,16 @@ class Judge:
         task = self._task(packed, acting)
         run_episodes(self.env, task, [(0, e) for e in range(self.n_episodes)], self.us, seen, limit)
         return np.array(seen[:limit], dtype=np.float64).reshape(-1, self.env.observation_space.shape[0])
+
+    def _checked(self, trees: Sequence[TreePolicy | Any], table: Any) -> list[TreePolicy | Any]:
+        """``trees`` as a list, each ``TreePolicy`` among them checked against the environment."""
+        trees = list(trees)
+        for tree in trees:
+            if isinstance(tree, TreePolicy):
+                check_env(tree, self.env)
+                if table is None and tree.action_set != self.action_set:
+                    raise ValueError("a judge judges trees of one action set: give Judge(..., action_set=...)")
+        return trees
 
     def action_rows(self, tree: TreePolicy | Any, table: Any = None) -> np.ndarray | None:
         """The values ``tree``'s leaves' actions index when acting from ``table`` (default: the
@@ -287,7 +292,7 @@ class Judge:
         (:mod:`cqi.tailor.replay`) runs only these. The python engine only."""
         if self.engine != "python":
             raise ValueError("returns_of() is for the python engine; the compiled one judges whole batches")
-        trees = list(trees)
+        trees = self._checked(trees, table)
         if not pairs:
             return np.zeros(0)
         packed = pack(trees)
@@ -306,7 +311,7 @@ class Judge:
         if self.engine != "python":
             raise ValueError("trace() is for the python engine")
         check_int("cap", cap, 1)
-        packed = pack([tree])
+        packed = pack(self._checked([tree], table))
         task = self._task(packed, self._acting(table, packed))
         jobs = [(0, e) for e in range(self.n_episodes)]
         if self.workers == 1 or not self._remakeable or len(jobs) < 2:
