@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from cqi.policy.tree_policy import leaves_of
 from cqi.tailor.shapes import Flat
 from cqi.training.judge import Judge
 
@@ -23,17 +24,9 @@ TRACE_CAP = 1_000_000  # the most observations a trace keeps (episodes beyond it
 
 
 def acting_on(f: Flat, states: np.ndarray) -> np.ndarray:
-    """The leaf action ``f`` takes at each row of ``states`` (the judge's test: ``x < threshold``
-    goes left, a NaN right)."""
-    node = np.zeros(len(states), dtype=np.int64)
-    rows = np.arange(len(states))
-    inside = np.flatnonzero(f.feature[node] >= 0)
-    while len(inside):
-        here = node[inside]
-        left = states[rows[inside], f.feature[here]] < f.threshold[here]
-        node[inside] = np.where(left, f.children_left[here], f.children_right[here])
-        inside = inside[f.feature[node[inside]] >= 0]
-    return f.action[node]
+    """The leaf action ``f`` takes at each row of ``states`` (the judge's routing rule)."""
+    leaves = leaves_of(f.feature, f.threshold, f.children_left, f.children_right, np.ascontiguousarray(states))
+    return f.action[leaves]
 
 
 class Replay:

@@ -313,21 +313,21 @@ class Judge:
         check_int("cap", cap, 1)
         packed = pack(self._checked([tree], table))
         task = self._task(packed, self._acting(table, packed))
-        jobs = [(0, e) for e in range(self.n_episodes)]
-        if self.workers == 1 or not self._remakeable or len(jobs) < 2:
-            rows = trace_episodes(self.env, task, jobs, self.us, cap)
-        else:
-            rows = self._run_in_pool(task, jobs, _worker_trace, cap)
+        rows = self._run(task, [(0, e) for e in range(self.n_episodes)], cap)
         returns = np.array([[r[0] for r in rows]])
         lengths = np.array([[r[1] for r in rows]], dtype=np.int64)
         ok = [r[2] for r in rows]
         successes = None if any(s is None for s in ok) else np.array([ok], dtype=np.bool_)
         return Verdict(returns, lengths, successes), [r[3] for r in rows]
 
-    def _run(self, task: tuple, jobs: list[tuple[int, int]]) -> list[tuple[float, int, bool | None]]:
+    def _run(self, task: tuple, jobs: list[tuple[int, int]], cap: int | None = None) -> list[Any]:
+        """Each job's ``(return, length, success)``, and with ``cap`` its observations too
+        (:func:`trace_episodes`), in this process or over the workers."""
         if self.workers == 1 or not self._remakeable or len(jobs) < 2:
-            return run_episodes(self.env, task, jobs, self.us)
-        return self._run_in_pool(task, jobs)
+            if cap is None:
+                return run_episodes(self.env, task, jobs, self.us)
+            return trace_episodes(self.env, task, jobs, self.us, cap)
+        return self._run_in_pool(task, jobs, cap)
 
     def _judge_python(self, packed: Packed, n: int, acting: Acting) -> Verdict:
         jobs = [(t, e) for t in range(packed.n_trees) for e in range(n)]
@@ -339,14 +339,14 @@ class Judge:
             returns[t, e], lengths[t, e], success[t, e] = total, steps, -1 if ok is None else ok
         return Verdict(returns, lengths, None if (success < 0).any() else success.astype(np.bool_))
 
-    def _run_in_pool(self, task: tuple, jobs: list[tuple[int, int]], work: Any = None, cap: int = 0) -> list[Any]:
-        """``jobs`` in blocks over the worker processes: by ``work(task, block)`` (default: their
-        returns), or by ``work(task, block, share)`` with each block's share of ``cap``."""
+    def _run_in_pool(self, task: tuple, jobs: list[tuple[int, int]], cap: int | None = None) -> list[Any]:
+        """``jobs`` in blocks over the worker processes (with ``cap``, traced: each block keeps
+        its share of ``cap`` observations)."""
         if self._pool is None:
             self._pool = process_pool(self.workers, _make_worker_env, (self.env.spec, self.us))
         blocks = np.array_split(np.arange(len(jobs)), min(len(jobs), 4 * self.workers))
-        extra = () if work is None else (max(1, cap // len(blocks)),)
-        work = _worker_episodes if work is None else work
+        extra = () if cap is None else (max(1, cap // len(blocks)),)
+        work = _worker_episodes if cap is None else _worker_trace
         pool = self._pool
         try:
             with sigint_blocked(), without_main((task, self.env.spec)):  # the workers start at the first submits
