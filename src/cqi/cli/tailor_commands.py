@@ -66,7 +66,12 @@ def add_refine_command(subparsers: Any) -> None:
     p.add_argument("--env", help="Gymnasium environment id (default: the one the policy records it was trained on)")
     p.add_argument("--max-nodes", type=at_least(1), required=True, help="the refined tree's most nodes")
     p.add_argument("--seconds", type=positive_seconds, help="stop searching after this long (default: until done)")
-    p.add_argument("--max-trees", type=at_least(1), help="stop after judging this many trees (default: until done)")
+    p.add_argument(
+        "--max-trees",
+        type=at_least(1),
+        help="stop once this many trees were judged (the batch of candidates under way is finished; "
+        "default: until done)",
+    )
     p.add_argument("--episodes", type=at_least(1), default=200, help="search episodes, and as many validation ones")
     p.add_argument("--epsilon", type=probability, default=0.0, help="exploration while judging (default: 0)")
     p.add_argument(

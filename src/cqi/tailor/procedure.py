@@ -75,7 +75,7 @@ class Procedure:
     """then improve the tree by the return of its episodes, within this many nodes (0: no refinement; beyond the
     paper; cqi.refine)"""
     refine_trees: int = 20_000
-    """the most candidate trees the refinement judges"""
+    """candidate trees the refinement judges (the batch of candidates under way when they are spent is finished)"""
     refine_episodes: int = 200
     """episodes the refinement judges each candidate on (and as many others that confirm each move)"""
 

@@ -32,7 +32,8 @@ refined tree is never worse on validation than the tree given (when that tree ha
 episodes, and that pruned tree is the one the guarantee is against; ``before`` still reports
 the given tree's returns). Everything is seeded: the same seed and budget give the same tree.
 Bounded by ``seconds`` the search stops when the time is up, so how far it got depends on the
-machine; ``max_trees`` (a budget in judged trees) does not.
+machine; ``max_trees`` (a budget in judged trees; the batch of candidates under way when it is
+spent is finished) does not.
 """
 
 from __future__ import annotations
