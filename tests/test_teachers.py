@@ -68,8 +68,10 @@ def test_gymnasiums_lunar_lander_heuristic_is_a_named_teacher():
     for _ in range(30):
         assert guide.action(obs) == heuristic(env.unwrapped, obs)
         obs, *_ = env.step(guide.action(obs))
-    with pytest.raises(ValueError, match="teaches a discrete LunarLander"):
+    with pytest.raises(ValueError, match="teaches the discrete LunarLander-v3, not LunarLander-v3 with continuous"):
         as_teacher("gymnasium:lunar_lander.heuristic", gym.make("LunarLander-v3", continuous=True))
+    with pytest.raises(ValueError, match=r"teaches the discrete LunarLander-v3, not CartPole-v1$"):
+        as_teacher("gymnasium:lunar_lander.heuristic", gym.make("CartPole-v1"))
 
 
 def test_a_teacher_that_misbehaves_is_named_in_one_clear_error():

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from pathlib import Path
 from typing import Any
 
 from tqdm.auto import tqdm
@@ -18,9 +19,9 @@ from cqi.core.seeding import resolve_seed
 from cqi.envs.making import EnvChoice, choose_env
 from cqi.files import write_text
 from cqi.policy.io import load_policy, save_policy
-from cqi.tailor.distill import WEIGHTS, distill
+from cqi.tailor.distill import WEIGHTS, distill, finite_or_none
 from cqi.tailor.refine import MOVES, refine, refine_restarts
-from cqi.tailor.teachers import named_teacher
+from cqi.tailor.teachers import NAMED, named_teacher
 from cqi.training.judge import JUDGE_CAP, time_limit_of
 from cqi.training.loop import check_env
 
@@ -188,8 +189,8 @@ def cmd_distill(args: argparse.Namespace) -> int:
     policy = d.policy
     record: dict[str, Any] = dict(
         teacher=args.teacher, env=choice.id, seed=seed, teacher_reward=d.teacher_reward,
-        student_reward=d.student_reward, loss=d.loss, agreement=d.agreement, chosen_round=d.chosen_round,
-        rounds=d.rounds, nodes=policy.n_nodes,
+        student_reward=finite_or_none(d.student_reward), loss=finite_or_none(d.loss), agreement=d.agreement,
+        chosen_round=d.chosen_round, rounds=d.rounds, nodes=policy.n_nodes,
     )  # fmt: skip
     print(f"distilled {args.teacher} on {choice.id} into {policy.n_nodes} nodes (seed {seed}):")
     states = d.rounds[-1]["states"]
@@ -218,24 +219,32 @@ def cmd_distill(args: argparse.Namespace) -> int:
 def load_teacher(args: argparse.Namespace) -> tuple[Any, EnvChoice]:
     """The teacher the flags name, and the environment to distil on."""
     name = args.teacher
-    if name.endswith(".json"):
+    if name.lower().endswith(".json"):
+        if args.teacher_algo:
+            raise UsageError(f"--teacher-algo goes with a model file (--teacher MODEL.zip), not the policy file {name}")
         teacher: Any = load_policy(name)
         return teacher, choose_env(args.env, teacher.metadata)
     if args.env is None:
         raise UsageError("give --env ID: the environment the teacher acts in")
     choice = EnvChoice(args.env)
-    if name.endswith(".zip"):
+    if name.lower().endswith(".zip") or (args.teacher_algo and ":" not in name):
         if not args.teacher_algo:
             raise UsageError(f"--teacher {name} is a model file: give --teacher-algo (dqn, ppo, a2c, ...)")
         from cqi.tailor.sb3 import load_model
 
+        path = name if name.lower().endswith(".zip") or not Path(name + ".zip").is_file() else name + ".zip"
         env = choice.make()
         try:
-            return load_model(name, args.teacher_algo, env), choice
+            return load_model(path, args.teacher_algo, env), choice
         finally:
             env.close()
     if args.teacher_algo:
         raise UsageError("--teacher-algo goes with a model file (--teacher MODEL.zip)")
+    if ":" not in name:
+        raise UsageError(
+            f"--teacher {name!r}: a teacher is MODEL.zip (with --teacher-algo), POLICY.json, MODULE:ATTR or "
+            f"{', '.join(NAMED)}"
+        )
     env = choice.make()
     try:  # resolved (imported) before anything is written
         return named_teacher(name, env, search_here=True), choice

@@ -19,6 +19,7 @@ returns and their agreement on the data. (``TreePolicy.simplify`` is the lossles
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,7 +29,7 @@ import numpy as np
 from cqi.core.actions import ActionSet
 from cqi.core.checks import check_int, check_real, check_seed
 from cqi.core.seeding import DISTILL_ROLLOUT, DISTILL_VALIDATE, env_seed, resolve_seed, stream
-from cqi.learners.base import env_names
+from cqi.learners.base import check_spaces, env_names
 from cqi.policy.tree_policy import TreePolicy, default_names, leaves_of
 from cqi.tailor.fit import fit_tree
 from cqi.tailor.refine import refine
@@ -174,6 +175,10 @@ def distill(
         check_int("polish", polish, 0)
     if weights not in WEIGHTS:
         raise ValueError(f"weights must be one of {', '.join(map(repr, WEIGHTS))}, got {weights!r}")
+    if not isinstance(env, gym.Env):
+        made = f"gymnasium.make({env!r})" if isinstance(env, str) else "gymnasium.make(ID)"
+        raise TypeError(f"env must be a gymnasium.Env (one environment: {made}), got {type(env).__name__}")
+    check_spaces(env.observation_space, env.action_space)
     if isinstance(env.action_space, gym.spaces.Box) and action_set is None:
         own = teacher.action_set if isinstance(teacher, TreePolicy) else None
         action_set = own if own is not None else ActionSet.from_space(env.action_space)
@@ -193,7 +198,15 @@ def distill(
     validation_seed = env_seed(seed, DISTILL_VALIDATE)
     validation = dict(steps=validation_steps, epsilon=validation_epsilon, seed=validation_seed)
     judged = teacher if isinstance(teacher, TreePolicy) else guide
-    teacher_reward = evaluate(judged, env, **validation).mean_episode_reward
+    teacher_result = evaluate(judged, env, **validation)
+    if teacher_result.n_episodes == 0:
+        limit = time_limit_of(env)
+        raise ValueError(
+            f"validation_steps {validation_steps} ended no episode of the teacher {guide.name}, so no return judges "
+            f"the students; give more validation steps"
+            + (f" (episodes of this environment stop at {limit} steps)" if limit else "")
+        )
+    teacher_reward = teacher_result.mean_episode_reward
     X = rollout_states(guide, env, states, exploration, rng, guide.action_set)
     y = guide.actions(X)
     best: tuple[tuple[float, int], TreePolicy, int, float] | None = None
@@ -202,17 +215,19 @@ def distill(
         w = state_weights(guide, X, weights)
         arrays = fit_tree(X, y, w, guide.n_actions, max_leaves)
         student = student_policy(guide, X, arrays, w, names, guide.action_set).simplify()
-        agreement = float(np.mean(student.predict(X)[0] == y))
+        agreement = agreement_of(student, X, y)
         reward = evaluate(student, env, **validation).mean_episode_reward
-        log.append(dict(round=k, states=len(X), agreement=agreement, reward=reward, nodes=student.n_nodes))
-        key = (reward, -student.n_nodes)
+        log.append(
+            dict(round=k, states=len(X), agreement=agreement, reward=finite_or_none(reward), nodes=student.n_nodes)
+        )
+        key = (score_of(reward), -student.n_nodes)
         if best is None or key > best[0]:
             best = (key, student, k, agreement)
         if k < rounds:
             more = rollout_states(student, env, max(1, states // 2), exploration, rng, guide.action_set)
             X, y = np.concatenate([X, more]), np.concatenate([y, guide.actions(more)])
     assert best is not None
-    (reward, _), student, chosen, agreement = best
+    (score, _), student, chosen, agreement = best
     budget = (2_000 if fused_chain(env) is not None else 0) if polish == "auto" else polish
     polished = None
     if budget:
@@ -222,16 +237,17 @@ def distill(
             max_steps=None if time_limit_of(env) else JUDGE_CAP,
         )  # fmt: skip
         polished_reward = evaluate(polished.policy, env, **validation).mean_episode_reward
-        if polished_reward >= reward:
-            student, reward = polished.policy, polished_reward
-            agreement = float(np.mean(student.predict(X)[0] == y))
-        log.append(dict(round="polish", states=len(X), agreement=agreement, reward=polished_reward,
+        if score_of(polished_reward) >= score:
+            student, score = polished.policy, score_of(polished_reward)
+            agreement = agreement_of(student, X, y)
+        log.append(dict(round="polish", states=len(X), agreement=agreement, reward=finite_or_none(polished_reward),
                         nodes=polished.policy.n_nodes, trees_judged=polished.trees_judged))  # fmt: skip
+    reward = score if math.isfinite(score) else math.nan  # (no student ended an episode)
     record = dict(
         edit="distill", teacher=guide.name, teacher_nodes=teacher.n_nodes if isinstance(teacher, TreePolicy) else None,
         max_leaves=max_leaves, nodes_after=student.n_nodes, chosen_round=chosen, agreement=agreement,
-        teacher_reward=teacher_reward, student_reward=reward, weights=weights, polished=polished is not None
-        and student is polished.policy, seed=seed,
+        teacher_reward=teacher_reward, student_reward=finite_or_none(reward), weights=weights,
+        polished=polished is not None and student is polished.policy, seed=seed,
     )  # fmt: skip
     if isinstance(teacher, TreePolicy):
         provenance = teacher.metadata
@@ -241,6 +257,23 @@ def distill(
             provenance["env"] = made
     student = student.with_edit(record, base=provenance)
     return Distillation(student, teacher_reward, reward, agreement, chosen, log)
+
+
+def agreement_of(student: TreePolicy, X: np.ndarray, y: np.ndarray) -> float:
+    """The share of the states ``X`` where the student picks the teacher's action ``y`` (indices:
+    in a Box action space, of the student's action set)."""
+    leaves = leaves_of(student.feature, student.threshold, student.children_left, student.children_right, X)
+    return float(np.mean(student.action[leaves] == y))
+
+
+def score_of(reward: float) -> float:
+    """A validation return as students are ranked by it: -inf when no episode ended (NaN)."""
+    return reward if reward == reward else -math.inf
+
+
+def finite_or_none(value: float) -> float | None:
+    """A return as a record keeps it: None when no episode ended (NaN is not JSON)."""
+    return value if math.isfinite(value) else None
 
 
 def state_weights(teacher: Teacher, X: np.ndarray, weights: str) -> np.ndarray:

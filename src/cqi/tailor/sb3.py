@@ -28,7 +28,9 @@ def import_sb3() -> Any:
 def algorithms() -> dict[str, Any]:
     """SB3's algorithms by their lower-case names (``dqn``, ``ppo``, ``a2c``, ...)."""
     sb3 = import_sb3()
-    return {name.lower(): getattr(sb3, name) for name in sb3.__all__ if isinstance(getattr(sb3, name), type)}
+    base = sb3.common.base_class.BaseAlgorithm
+    found = (getattr(sb3, name) for name in sb3.__all__)
+    return {cls.__name__.lower(): cls for cls in found if isinstance(cls, type) and issubclass(cls, base)}
 
 
 def load_model(path: str, algo: str, env: gym.Env) -> Any:

@@ -5,19 +5,23 @@
 * a :class:`~cqi.TreePolicy` (its Q values come along);
 * a plain callable ``obs -> action``;
 * an object with a Stable-Baselines3-style ``predict(obs, state=None, episode_start=None,
-  deterministic=True) -> (action, state)`` (an SB3 model, or a controller written that way); an
-  object that also has ``q_values(obs)`` (the Q value of every action) offers Q values;
+  deterministic=True) -> (action, state)`` (an SB3 model, or a controller written that way; a
+  ``predict(obs)`` without SB3's keywords is called without them); an object that also has
+  ``q_values(obs)`` (the Q value of every action) offers Q values;
 * a name: ``"gymnasium:lunar_lander.heuristic"`` (Gymnasium's own LunarLander controller), or
   ``"MODULE:ATTR"``, the callable or object ``ATTR`` of the importable module ``MODULE``.
 
 :func:`as_teacher` wraps any of them in a :class:`Teacher`, which labels batches of states (in one
 call when the teacher takes batches, else state by state), checks every action against the
-environment's action space, and turns a teacher's own error into one clear ``ValueError``.
+environment's action space (a Discrete index, or values within a Box's bounds, in any shape that
+holds them), hands the teacher states in the observation space's dtype, and turns a teacher's own
+error into one clear ``ValueError``.
 """
 
 from __future__ import annotations
 
 import importlib
+import inspect
 import os
 import sys
 from collections.abc import Callable
@@ -67,6 +71,8 @@ class Teacher:
         self._act, self._batch_act, self._q, self._batch_q = act, batch_act, q_values, batch_q
         self.name = name
         self.space = space
+        # States reach the teacher as the environment gives them (a float32 network fails on float64).
+        self.obs_dtype = getattr(env.observation_space, "dtype", None)
         self.action_set = action_set if isinstance(space, gym.spaces.Box) else None
         self.n_actions = int(space.n) if self.action_set is None else self.action_set.n
         self.tree: TreePolicy | None = None  # the tree behind a tree's teacher (tree_teacher)
@@ -77,12 +83,12 @@ class Teacher:
 
     def action(self, obs: np.ndarray) -> int:
         """The teacher's action in one state, as an index (checked)."""
-        return self._index(self._call(self._act, obs), obs)
+        return self._index(self._call(self._act, self._as_obs(obs)), obs)
 
     def actions(self, X: np.ndarray) -> np.ndarray:
         """The teacher's actions in the states ``X`` (rows), as indices (checked)."""
         if self._batch_act is not None:
-            out = np.asarray(self._call(self._batch_act, X))
+            out = np.asarray(self._call(self._batch_act, self._as_obs(X)))
             if len(out) == len(X) and (self.action_set is not None or out.shape == (len(X),)):
                 return np.array([self._index(a, x) for a, x in zip(out, X, strict=True)], dtype=np.int64)
         return np.array([self.action(x) for x in X], dtype=np.int64)
@@ -90,6 +96,7 @@ class Teacher:
     def q_values(self, X: np.ndarray) -> np.ndarray:
         """The teacher's Q value of every action in the states ``X``, shape (n, actions)."""
         assert self._q is not None
+        X = self._as_obs(X)
         if self._batch_q:
             q = np.asarray(self._call(self._q, X), dtype=np.float64)
         else:  # state by state: an object's q_values may be written for one observation
@@ -108,9 +115,14 @@ class Teacher:
         obs = np.asarray(observation)
         if obs.ndim == 2:
             return np.array([self.predict(x)[0] for x in obs]), None
-        raw = self._call(self._act, obs)
+        raw = self._call(self._act, self._as_obs(obs))
         self._index(raw, obs)
-        return (int(whole_number(raw)) if self.action_set is None else np.asarray(raw, dtype=self.space.dtype)), None
+        if self.action_set is None:
+            return int(whole_number(raw)), None
+        return np.asarray(raw, dtype=self.space.dtype).reshape(self.space.shape), None
+
+    def _as_obs(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(x) if self.obs_dtype is None else np.asarray(x, dtype=self.obs_dtype)
 
     def _call(self, fn: Callable[[np.ndarray], Any], x: np.ndarray) -> Any:
         try:
@@ -122,11 +134,22 @@ class Teacher:
 
     def _index(self, action: Any, obs: np.ndarray) -> int:
         if self.action_set is not None:
-            values = np.asarray(action, dtype=np.float64) if np.asarray(action).dtype.kind in "fiub" else None
+            try:
+                given = np.asarray(action)
+            except (TypeError, ValueError):  # ragged, such as SB3's (action, state) pair
+                given = None
+            values = given.astype(np.float64) if given is not None and given.dtype.kind in "fiub" else None
             if values is None or values.size != self.action_set.dims or not np.isfinite(values).all():
                 raise ValueError(
                     f"the teacher {self.name} gave the action {action!r} for the state {state_text(obs)}, which is "
                     f"not {self.action_set.dims} finite number(s) of the action space {self.space}"
+                )
+            inside = values.astype(self.space.dtype).reshape(self.space.shape)
+            if not (np.all(inside >= self.space.low) and np.all(inside <= self.space.high)):
+                raise ValueError(
+                    f"the teacher {self.name} gave the action {action!r} for the state {state_text(obs)}, which is "
+                    f"outside the action space {self.space}; a teacher must act within its bounds (clip its "
+                    "actions: np.clip(action, env.action_space.low, env.action_space.high))"
                 )
             return int(self.action_set.nearest(values.reshape(1, -1))[0])
         a = whole_number(action)
@@ -166,6 +189,10 @@ def as_teacher(teacher: Any, env: gym.Env, action_set: ActionSet | None = None) 
         return as_teacher(named_teacher(teacher, env), env, action_set)
     if isinstance(teacher, TreePolicy):
         return tree_teacher(teacher, env, action_set)
+    if isinstance(teacher, type):
+        raise TypeError(
+            f"the teacher {teacher.__name__} is a class; pass an instance of it ({teacher.__name__}(...)) or a function"
+        )
     if is_sb3_model(teacher):
         from cqi.tailor.sb3 import sb3_teacher
 
@@ -174,12 +201,18 @@ def as_teacher(teacher: Any, env: gym.Env, action_set: ActionSet | None = None) 
     q = q if callable(q) else None
     predict = getattr(teacher, "predict", None)
     if callable(predict):
+        name = type(teacher).__name__
+        asks = {"deterministic": True} if takes_keyword(predict, "deterministic") else {}
+
         # One state at a time: an object written for one observation may index a batch wrongly
         # and still return an array of the right length.
         def act(x: np.ndarray) -> Any:
-            return predict(x, deterministic=True)[0]
+            out = predict(x, **asks)
+            if not isinstance(out, (tuple, list)) or len(out) != 2:
+                raise TypeError(f"{name}.predict must return (action, state), as SB3's does; got {out!r}")
+            return out[0]
 
-        return Teacher(act, env, type(teacher).__name__, q_values=q, action_set=action_set)
+        return Teacher(act, env, name, q_values=q, action_set=action_set)
     if callable(teacher):
         name = getattr(teacher, "__name__", type(teacher).__name__)
         return Teacher(teacher, env, name, q_values=q, action_set=action_set)
@@ -187,6 +220,16 @@ def as_teacher(teacher: Any, env: gym.Env, action_set: ActionSet | None = None) 
         f"a teacher is a TreePolicy, a callable obs -> action, an object with predict(obs) -> (action, state), or a "
         f"name such as 'MODULE:ATTR'; got {type(teacher).__name__}"
     )
+
+
+def takes_keyword(fn: Callable[..., Any], name: str) -> bool:
+    """Whether ``fn`` accepts the keyword argument ``name`` (a ``predict(obs)`` written without
+    SB3's ``deterministic`` is called without it)."""
+    try:
+        parameters = inspect.signature(fn).parameters.values()
+    except (TypeError, ValueError):  # no signature to read (a builtin): call it as SB3's
+        return True
+    return any(p.name == name or p.kind is inspect.Parameter.VAR_KEYWORD for p in parameters)
 
 
 def is_sb3_model(teacher: Any) -> bool:
@@ -231,6 +274,13 @@ def named_teacher(name: str, env: gym.Env, *, search_here: bool = False) -> Any:
         if not hasattr(found, part):
             raise ValueError(f"teacher {name!r}: {module_name} has no {attribute!r}")
         found = getattr(found, part)
+    acts = isinstance(found, TreePolicy) or callable(getattr(found, "predict", None)) or callable(found)
+    if isinstance(found, (str, type)) or inspect.ismodule(found) or not acts:
+        what = "a class (name an instance of it)" if isinstance(found, type) else f"a {type(found).__name__}"
+        raise ValueError(
+            f"teacher {name!r} is {what}; it must name a callable obs -> action or an object with "
+            "predict(obs) -> (action, state)"
+        )
     return found
 
 
@@ -243,7 +293,9 @@ def lunar_lander_heuristic(env: gym.Env) -> Callable[[np.ndarray], int]:
         raise ImportError("the LunarLander heuristic needs Box2D: pip install 'cqi[box2d]'") from None
     lander = env.unwrapped
     if not isinstance(lander, LunarLander) or lander.continuous:
-        raise ValueError(f"gymnasium:lunar_lander.heuristic teaches a discrete LunarLander, not {env.spec or env}")
+        what = env.spec.id if env.spec is not None else type(lander).__name__
+        what += " with continuous actions" if isinstance(lander, LunarLander) else ""
+        raise ValueError(f"gymnasium:lunar_lander.heuristic teaches the discrete LunarLander-v3, not {what}")
 
     def heuristic_action(obs: np.ndarray) -> int:
         return int(heuristic(lander, np.asarray(obs)))
