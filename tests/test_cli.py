@@ -47,7 +47,9 @@ def test_train_writes_policy_and_metrics_then_eval_reads_them(tmp_path, capsys):
     printed = capsys.readouterr().out
     settings, tree = printed.split("\n", 2)[:2]
     assert settings.startswith("settings derived from CartPole-v1 (horizon 500,")
-    assert settings.endswith("flags given: --steps, --refine-trees, --gamma, --alpha, --split-threshold-max")
+    assert settings.endswith(
+        "flags given over it: --steps 20000, --refine-trees 200, --gamma 0.99, --alpha 0.05, --split-threshold-max 1.0"
+    )
     assert tree.startswith("|--- ") and "evaluation at epsilon 0.05: mean reward" in printed
     metrics = json.loads((out / "metrics.json").read_text())
     policy = json.loads((out / "policy.json").read_text())

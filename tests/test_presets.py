@@ -142,7 +142,9 @@ def test_cli_says_which_settings_it_uses(tmp_path, capsys):
     common = ["--steps", "3000", "--eval-steps", "500", "--seed", "0", "--no-pictures", "--no-log-episodes"]
     assert main(["train", "--env", "cqi/RobotNavA-v0", *common, "--out", str(tmp_path / "a")]) == 0
     first = capsys.readouterr().out.splitlines()[0]
-    assert first.startswith("preset 'cqi/RobotNavA-v0' (presets.toml") and first.endswith("flags given: --steps")
+    assert first.startswith("preset 'cqi/RobotNavA-v0' (presets.toml") and first.endswith(
+        "flags given over it: --steps 3000"
+    )
     assert main(["train", "--env", "CartPole-v1", "--preset", "none", *common, "--out", str(tmp_path / "b")]) == 0
     assert capsys.readouterr().out.startswith("preset none: the learner's own defaults")
     metrics = json.loads((tmp_path / "b" / "metrics.json").read_text())

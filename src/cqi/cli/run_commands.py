@@ -27,9 +27,9 @@ from cqi.cli.common import (
     with_flags,
 )
 from cqi.cli.config import TrainConfig, cli_fields, flag
-from cqi.cli.train_flags import add_train_arguments, description
+from cqi.cli.train_flags import add_train_arguments, description, shown
 from cqi.core.seeding import resolve_seed
-from cqi.envs.making import EnvChoice, choose_env
+from cqi.envs.making import EnvChoice, choose_env, env_spec
 from cqi.envs.reference import ShortestPath, TowardGoal
 from cqi.envs.robotnav import RobotNavEnv
 from cqi.files import FileSet, save_figure, write_text
@@ -57,8 +57,9 @@ def train_settings(args: argparse.Namespace) -> tuple[TrainConfig, Preset, dict[
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", PresetEnvWarning)  # cmd_train says it in one line
             preset = preset_for(env_id, algo, given.get("preset"))
-    except ValueError as e:
-        raise UsageError(f"--preset: {e}") from None
+    except ValueError as e:  # a preset given that is wrong, or an environment settings cannot be derived from
+        where = "--preset" if given.get("preset") else f"--env {env_id} (deriving its settings)"
+        raise UsageError(f"{where}: {e}") from None
     try:
         run = TrainConfig(**{**preset.run_settings(given.get("steps")), **given})
     except ValueError as e:
@@ -80,8 +81,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     run, preset, params = train_settings(args)
     choice = EnvChoice(run.env)
     out = output_dir("--out", run.out)  # made once every argument is known to be good
-    given = [flag(name) for name in settings_given(args)]
-    print(preset.describe() + (f"; flags given: {', '.join(given)}" if given else ""))
+    given = [f"{flag(name)} {shown(getattr(args, name))}" for name in settings_given(args)]
+    print(preset.describe() + (f"; flags given over it: {', '.join(given)}" if given else ""))
     if preset.env != run.env:
         print(f"cqi train: warning: {mismatch_words(preset, run.env)}", file=sys.stderr)
     log = EpisodeLog()
@@ -180,8 +181,8 @@ def episode_limit(choice: EnvChoice, max_episode_steps: int = 0) -> int | None:
     if max_episode_steps or choice.max_episode_steps:
         return max_episode_steps or choice.max_episode_steps
     try:
-        return gym.spec(choice.id).max_episode_steps or None
-    except gym.error.Error:
+        return env_spec(choice.id).max_episode_steps or None
+    except (gym.error.Error, ImportError):
         return None
 
 
@@ -203,8 +204,9 @@ def save_pictures(policy: Any, choice: EnvChoice, files: FileSet, seed: int, max
         kwargs["max_episode_steps"] = limit
     try:
         episode = play_episode(policy, choice.id, seed=seed, max_steps=PICTURE_STEPS, **kwargs)
-    except (gym.error.Error, ImportError, ValueError, TypeError) as e:
-        print(f"no pictures: {e}")
+    except Exception as e:  # pictures are extra: whatever stops them, the run's files are kept
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        print(f"no pictures: {first or type(e).__name__}")
         return
     result = {True: ", reached the goal", False: ", did not reach the goal", None: ""}[episode.success]
     shown = cut_words(episode, f"the picture stops at {PICTURE_STEPS}", limit)

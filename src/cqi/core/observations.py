@@ -13,6 +13,7 @@ string, not complex).
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -63,6 +64,14 @@ def is_plain_observation(obs: Any, n_features: int) -> bool:
         and obs.shape[0] == n_features
         and obs.flags.c_contiguous
     )
+
+
+def finite_return(total: float) -> float:
+    """An episode's return, or a ``ValueError`` when a reward in it was not finite (NaN or inf
+    would make every mean, and so every comparison of trees, meaningless)."""
+    if not math.isfinite(total):
+        raise ValueError(f"an episode's return is {total}: the environment gave a reward that is not finite")
+    return total
 
 
 def as_reward(reward: Any) -> float:

@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
+from multiprocessing.reduction import ForkingPickler
 from typing import Any
 
 from cqi.interrupts import sigint_blocked, sigint_ignored
@@ -122,6 +123,7 @@ def run_jobs(fn: Callable[..., Any], jobs: list[tuple], workers: int, ray: str |
         return run_on_ray(fn, jobs, ray)
     if workers <= 1 or len(jobs) <= 1:
         return [fn(*job) for job in jobs]
+    check_picklable((fn, jobs[0]), "the work")
     pool = process_pool(min(workers, len(jobs)))
     try:
         with sigint_blocked(), without_main((fn, jobs)):  # the workers start at the first submits
@@ -132,6 +134,20 @@ def run_jobs(fn: Callable[..., Any], jobs: list[tuple], workers: int, ray: str |
         raise
     pool.shutdown(wait=True)
     return results
+
+
+def check_picklable(obj: Any, what: str) -> None:
+    """A ValueError that says what to do when ``obj`` cannot be sent to a worker process (an
+    environment registered with a lambda or a local class as its entry point, most often)."""
+    try:
+        ForkingPickler.dumps(obj)
+    except Exception as e:  # PicklingError, or AttributeError / TypeError for local objects
+        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
+        raise ValueError(
+            f"cannot send {what} to worker processes ({type(e).__name__}: {first}); register the environment with "
+            "an importable entry point ('module:Class', not a lambda or a local class), or run in one process "
+            "(workers=1, --workers 1)"
+        ) from None
 
 
 def run_on_ray(fn: Callable[..., Any], jobs: list[tuple], address: str) -> list[Any]:

@@ -13,6 +13,7 @@ user, not the file, decides what is imported. An id given by the user (``--env``
 
 from __future__ import annotations
 
+import importlib
 import re
 from dataclasses import dataclass, field
 from typing import Any
@@ -50,6 +51,15 @@ class EnvChoice:
             raise ValueError(f"cannot make environment {self.id!r} ({self.source}): {e}") from None
         except TypeError as e:  # make arguments the environment does not take
             raise ValueError(f"cannot make environment {self.id!r} with {kwargs} ({self.source}): {e}") from None
+
+
+def env_spec(env_id: str) -> gym.envs.registration.EnvSpec:
+    """The registration of ``env_id``, also in the ``module:ID`` form ``gymnasium.make`` takes
+    (the module imported first, as make does; ``gymnasium.spec`` alone knows only ``ID``)."""
+    module, colon, name = env_id.partition(":")
+    if colon:
+        importlib.import_module(module)
+    return gym.spec(name if colon else env_id)
 
 
 def recorded_env(metadata: dict[str, Any]) -> EnvChoice | None:

@@ -136,9 +136,9 @@ class TuneProtocol:
 def env_limit(env_id: str) -> int | None:
     """The environment's own episode limit (``max_episode_steps`` of its registration), if any."""
     try:
-        import gymnasium as gym
+        from cqi.envs.making import env_spec
 
-        spec = gym.spec(env_id)
+        spec = env_spec(env_id)
     except Exception:  # unknown ids are reported when the environment is made
         return None
     return spec.max_episode_steps or None

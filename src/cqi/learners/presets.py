@@ -56,6 +56,7 @@ import gymnasium as gym
 import numpy as np
 import tomllib
 
+from cqi.core.observations import as_reward
 from cqi.core.seeding import DERIVE_PROBE, stream
 from cqi.files import UnreadableFile, read_regular
 from cqi.training.schedules import LinearSchedule
@@ -372,7 +373,9 @@ def probe(env: gym.Env, steps: int, seed: int) -> tuple[np.ndarray, list[int]]:
     length = 0
     for i, a in enumerate(actions):
         _, r, terminated, truncated, _ = env.step(a)
-        rewards[i] = float(r)
+        rewards[i] = as_reward(r)
+        if not math.isfinite(rewards[i]):
+            raise ValueError(f"the environment gave the reward {rewards[i]} on a random step; check its rewards")
         length += 1
         if terminated or truncated:
             lengths.append(length)

@@ -48,18 +48,31 @@ def play_episode(
     rng = stream(seed, EVAL_EXPLORE)
     act = policy_actor(policy, env.action_space)
     obs, _ = env.reset(seed=env_seed(seed, EVAL_ENV))
-    frames = [env.render()]
+    frames = [rendered(env, env_id)]
     total, success, ended = 0.0, None, False
     for _ in range(max_steps):
         obs, reward, terminated, truncated, info = env.step(act(obs, epsilon, rng.random()))
         total += float(reward)
-        frames.append(env.render())
+        frames.append(rendered(env, env_id))
         if terminated or truncated:
             success = None if info.get("is_success") is None else bool(info["is_success"])
             ended = True
             break
     env.close()
     return PicturedEpisode(frames, total, success, ended)
+
+
+def rendered(env: gym.Env, env_id: str) -> np.ndarray:
+    """The environment's frame, checked: a ValueError (saying why there is no picture) when it
+    cannot render or gives something that is not an image."""
+    try:
+        frame = env.render()
+    except NotImplementedError:
+        raise ValueError(f"{env_id} does not draw itself (its render() is not implemented)") from None
+    image = np.asarray(frame) if frame is not None else None
+    if image is None or image.ndim != 3 or image.shape[2] not in (3, 4) or image.dtype.kind not in "uif":
+        raise ValueError(f"{env_id}'s render() in rgb_array mode gave {type(frame).__name__}, not an image")
+    return image
 
 
 def record_episode(

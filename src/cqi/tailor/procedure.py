@@ -33,7 +33,7 @@ import numpy as np
 from cqi.core.checks import check_int
 from cqi.core.processes import run_jobs
 from cqi.core.seeding import KEEP_BEST, RESTART, env_seed, resolve_seed
-from cqi.envs.making import EnvChoice
+from cqi.envs.making import EnvChoice, env_spec
 from cqi.learners.base import TreeLearner, learner_classes
 from cqi.learners.presets import PROBABILITY_SETTINGS, WHOLE_SETTINGS, Preset, preset_for, setting_problem
 from cqi.policy.tree_policy import TreePolicy
@@ -131,8 +131,8 @@ def judge_limit(env: EnvChoice, max_episode_steps: int) -> int:
     if max_episode_steps or env.max_episode_steps:
         return max_episode_steps
     try:
-        own = gym.spec(env.id).max_episode_steps
-    except gym.error.Error:  # unknown ids are reported when the environment is made
+        own = env_spec(env.id).max_episode_steps
+    except (gym.error.Error, ImportError):  # unknown ids are reported when the environment is made
         own = None
     return 0 if own else JUDGE_CAP
 
@@ -263,7 +263,7 @@ class Run:
         """The restarts in worker processes (or Ray tasks), each with its own copy of the judge and
         the callback; their checks and records taken in afterwards in restart order, as if the
         restarts had run one after the other."""
-        spec = gym.spec(self.env.id)
+        spec = env_spec(self.env.id)
         jobs = [
             (spec, self.env, self.procedure, self.params, self.seed, self.max_episode_steps, k, self.callback)
             for k in range(self.procedure.restarts)

@@ -10,7 +10,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from cqi.core.checks import check_int, check_real, check_seed
-from cqi.core.observations import as_observation, as_reward
+from cqi.core.observations import as_observation, as_reward, finite_return
 from cqi.core.seeding import EVAL_ENV, EVAL_EXPLORE, env_seed, resolve_seed, stream
 from cqi.core.tree import explore_action
 from cqi.policy.tree_policy import TreePolicy, policy_act
@@ -89,7 +89,7 @@ def evaluate(
                 ep_reward += as_reward(reward)
                 ep_steps += 1
                 if terminated or truncated:
-                    tally.add(ep_reward, success_of(info))
+                    tally.add(finite_return(ep_reward), success_of(info))
                     ep_reward, ep_steps = 0.0, 0
                     obs, _ = env.reset()
             done += len(us)

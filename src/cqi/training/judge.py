@@ -39,7 +39,8 @@ from gymnasium.wrappers import TimeLimit
 
 from cqi.core.actions import ActionSet
 from cqi.core.checks import check_int, check_real
-from cqi.core.processes import process_pool, sigint_blocked, stop_pool, without_main
+from cqi.core.observations import finite_return
+from cqi.core.processes import check_picklable, process_pool, sigint_blocked, stop_pool, without_main
 from cqi.core.seeding import JUDGE_EXPLORE, stream
 from cqi.core.tree import explore_action
 from cqi.policy.tree_policy import TreePolicy
@@ -343,6 +344,7 @@ class Judge:
         """``jobs`` in blocks over the worker processes (with ``cap``, traced: each block keeps
         its share of ``cap`` observations)."""
         if self._pool is None:
+            check_picklable(self.env.spec, "the environment")
             self._pool = process_pool(self.workers, _make_worker_env, (self.env.spec, self.us))
         blocks = np.array_split(np.arange(len(jobs)), min(len(jobs), 4 * self.workers))
         extra = () if cap is None else (max(1, cap // len(blocks)),)
@@ -450,7 +452,7 @@ def run_episodes(
             if terminated or truncated:
                 break
         success = info.get("is_success")
-        out.append((total, steps, None if success is None else bool(success)))
+        out.append((finite_return(total), steps, None if success is None else bool(success)))
     return out
 
 
