@@ -104,3 +104,13 @@ def test_an_environment_that_cannot_reach_the_workers_says_how_to_go_on(user_mod
     with pytest.raises(ValueError, match=r"cannot send the environment to worker processes"):
         cqi.refine(policy, gym.make(f"{user_module}/Lambda-v0"), max_nodes=1, max_trees=4, search_episodes=2,
                    validation_episodes=2, workers=2, engine="python")  # fmt: skip
+
+
+def test_an_environment_id_where_an_environment_belongs_is_one_clear_error():
+    policy = cqi.train("CartPole-v1", preset="none", steps=500, seed=0).policy
+    with pytest.raises(TypeError, match=r"env must be a gymnasium\.Env .*gymnasium\.make\('CartPole-v1'\)"):
+        cqi.evaluate(policy, "CartPole-v1", steps=100)
+    with pytest.raises(TypeError, match=r"env must be a gymnasium\.Env .*gymnasium\.make\('CartPole-v1'\)"):
+        cqi.refine(policy, "CartPole-v1", max_nodes=3)
+    with pytest.raises(TypeError, match=r"moves must be a sequence of move names, such as \('prune',\)"):
+        cqi.refine(policy, gym.make("CartPole-v1"), max_nodes=3, moves="prune")

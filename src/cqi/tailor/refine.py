@@ -667,6 +667,8 @@ def refine(
         check_int("max_trees", max_trees, 1)
     check_int("search_episodes", search_episodes, 1, 100_000)
     check_int("validation_episodes", validation_episodes, 1, 100_000)
+    if isinstance(moves, str):
+        raise TypeError(f"moves must be a sequence of move names, such as ({moves!r},); got the string {moves!r}")
     unknown = sorted(set(moves) - set(MOVES))
     if unknown:
         raise ValueError(f"unknown moves {unknown}; the moves are {list(MOVES)}")

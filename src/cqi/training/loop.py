@@ -39,6 +39,9 @@ def check_env(owner: TreeLearner | TreePolicy, env: gym.Env) -> None:
     """The environment's spaces must match the learner's or the policy's features and actions
     (a Box action space: the owner's action set must fit it)."""
     kind = "policy" if hasattr(owner, "to_dict") else "learner"
+    if not isinstance(env, gym.Env):
+        made = f"gymnasium.make({env!r})" if isinstance(env, str) else "gymnasium.make(ID)"
+        raise TypeError(f"env must be a gymnasium.Env (one environment: {made}), got {type(env).__name__}")
     obs_space, act_space = env.observation_space, env.action_space
     if not isinstance(obs_space, gym.spaces.Box) or obs_space.shape != (owner.n_features,):
         raise ValueError(
