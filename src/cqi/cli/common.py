@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import re
 import sys
 from collections.abc import Iterable
@@ -82,10 +81,6 @@ def learner_params(algo: str, args: argparse.Namespace, base: dict[str, Any]) ->
         return dataclasses.asdict(cls.config_class(**{**base, **given}))
     except (ValueError, TypeError) as e:
         raise UsageError(with_flags(str(e), [*given, *(f.name for f in cli_fields(TrainConfig))])) from None
-
-
-def finite_or_none(x: float | None) -> float | None:
-    return None if x is None or (isinstance(x, float) and math.isnan(x)) else x
 
 
 def describe(result: Evaluation) -> str:

@@ -17,7 +17,6 @@ from cqi.cli.common import (
     UsageError,
     at_least,
     describe,
-    finite_or_none,
     learner_params,
     output_dir,
     output_file,
@@ -32,6 +31,7 @@ from cqi.core.seeding import resolve_seed
 from cqi.envs.making import EnvChoice, choose_env, env_spec
 from cqi.envs.reference import ShortestPath, TowardGoal
 from cqi.envs.robotnav import RobotNavEnv
+from cqi.errors import first_line
 from cqi.files import FileSet, save_figure, write_text
 from cqi.learners.presets import Preset, PresetEnvWarning, mismatch_words, preset_for
 from cqi.plots.curves import plot_learning_curve
@@ -40,6 +40,7 @@ from cqi.policy.io import load_policy, save_policy
 from cqi.tailor.procedure import Outcome, Procedure, run_procedure
 from cqi.training.callbacks import EpisodeLog
 from cqi.training.evaluation import evaluate
+from cqi.training.records import finite_or_none
 from cqi.version import __version__
 
 
@@ -205,8 +206,7 @@ def save_pictures(policy: Any, choice: EnvChoice, files: FileSet, seed: int, max
     try:
         episode = play_episode(policy, choice.id, seed=seed, max_steps=PICTURE_STEPS, **kwargs)
     except Exception as e:  # pictures are extra: whatever stops them, the run's files are kept
-        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
-        print(f"no pictures: {first or type(e).__name__}")
+        print(f"no pictures: {first_line(e)}")
         return
     result = {True: ", reached the goal", False: ", did not reach the goal", None: ""}[episode.success]
     shown = cut_words(episode, f"the picture stops at {PICTURE_STEPS}", limit)

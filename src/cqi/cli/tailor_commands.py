@@ -19,11 +19,12 @@ from cqi.core.seeding import resolve_seed
 from cqi.envs.making import EnvChoice, choose_env
 from cqi.files import write_text
 from cqi.policy.io import load_policy, save_policy
-from cqi.tailor.distill import WEIGHTS, distill, finite_or_none
+from cqi.tailor.distill import WEIGHTS, distill
 from cqi.tailor.refine import MOVES, refine, refine_restarts
 from cqi.tailor.teachers import NAMED, named_teacher
 from cqi.training.judge import JUDGE_CAP, time_limit_of
 from cqi.training.loop import check_env
+from cqi.training.records import finite_or_none
 
 REFINE_EXAMPLES = """\
 Every candidate tree is judged on the return of --episodes search episodes; a change is kept only

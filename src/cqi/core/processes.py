@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterator
 from multiprocessing.reduction import ForkingPickler
 from typing import Any
 
+from cqi.errors import first_line
 from cqi.interrupts import sigint_blocked, sigint_ignored
 
 __all__ = ["process_pool", "run_jobs", "sigint_blocked", "sigint_ignored", "stop_pool", "without_main", "worker_setup"]
@@ -142,10 +143,9 @@ def check_picklable(obj: Any, what: str) -> None:
     try:
         ForkingPickler.dumps(obj)
     except Exception as e:  # PicklingError, or AttributeError / TypeError for local objects
-        first = str(e).strip().splitlines()[0] if str(e).strip() else ""
         raise ValueError(
-            f"cannot send {what} to worker processes ({type(e).__name__}: {first}); register the environment with "
-            "an importable entry point ('module:Class', not a lambda or a local class), or run in one process "
+            f"cannot send {what} to worker processes ({type(e).__name__}: {first_line(e)}); register the environment "
+            "with an importable entry point ('module:Class', not a lambda or a local class), or run in one process "
             "(workers=1, --workers 1)"
         ) from None
 
@@ -160,7 +160,7 @@ def run_on_ray(fn: Callable[..., Any], jobs: list[tuple], address: str) -> list[
         try:
             ray.init(address=None if address == "local" else address, include_dashboard=False, log_to_driver=False)
         except (ConnectionError, RuntimeError, ValueError, TimeoutError) as e:
-            first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+            first = first_line(e)
             raise ValueError(f"--ray {address}: cannot start or reach a Ray cluster ({first})") from None
     remote = ray.remote(num_cpus=1)(fn)
     return ray.get([remote.remote(*job) for job in jobs])

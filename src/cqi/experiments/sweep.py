@@ -26,6 +26,7 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from cqi.core.processes import process_pool, sigint_blocked, sigint_ignored, stop_pool
+from cqi.errors import first_line
 from cqi.experiments.config import Experiment, Trial
 from cqi.experiments.store import ResultsStore, StoreError, check_store_path
 
@@ -117,7 +118,7 @@ class RayBackend:
             try:
                 ray.init(address=None if address == "local" else address, include_dashboard=False, log_to_driver=False)
             except (ConnectionError, RuntimeError, ValueError, TimeoutError) as e:
-                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                first = first_line(e)
                 raise ValueError(f"--ray {address}: cannot start or reach a Ray cluster ({first})") from None
         self.remote = ray.remote(num_cpus=1)(run_trial_safely)
 

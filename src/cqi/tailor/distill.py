@@ -37,7 +37,8 @@ from cqi.tailor.teachers import Teacher, as_teacher
 from cqi.training.evaluation import evaluate
 from cqi.training.fused import fused_chain, fused_rollout
 from cqi.training.judge import JUDGE_CAP, time_limit_of
-from cqi.training.loop import check_env, env_record
+from cqi.training.loop import check_env, check_is_env, env_record
+from cqi.training.records import finite_or_none
 from cqi.version import __version__
 
 
@@ -175,9 +176,7 @@ def distill(
         check_int("polish", polish, 0)
     if weights not in WEIGHTS:
         raise ValueError(f"weights must be one of {', '.join(map(repr, WEIGHTS))}, got {weights!r}")
-    if not isinstance(env, gym.Env):
-        made = f"gymnasium.make({env!r})" if isinstance(env, str) else "gymnasium.make(ID)"
-        raise TypeError(f"env must be a gymnasium.Env (one environment: {made}), got {type(env).__name__}")
+    check_is_env(env)
     check_spaces(env.observation_space, env.action_space)
     if isinstance(env.action_space, gym.spaces.Box) and action_set is None:
         own = teacher.action_set if isinstance(teacher, TreePolicy) else None
@@ -269,11 +268,6 @@ def agreement_of(student: TreePolicy, X: np.ndarray, y: np.ndarray) -> float:
 def score_of(reward: float) -> float:
     """A validation return as students are ranked by it: -inf when no episode ended (NaN)."""
     return reward if reward == reward else -math.inf
-
-
-def finite_or_none(value: float) -> float | None:
-    """A return as a record keeps it: None when no episode ended (NaN is not JSON)."""
-    return value if math.isfinite(value) else None
 
 
 def state_weights(teacher: Teacher, X: np.ndarray, weights: str) -> np.ndarray:

@@ -12,6 +12,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from cqi.errors import first_line
 from cqi.tailor.teachers import Teacher
 
 INSTALL = "pip install 'cqi[sb3]'"
@@ -44,7 +45,7 @@ def load_model(path: str, algo: str, env: gym.Env) -> Any:
     try:
         model = known[algo.lower()].load(str(file), device="cpu")
     except Exception as e:  # a zip that is not a model, a model of another algorithm, a damaged file
-        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        first = first_line(e)
         raise ValueError(f"--teacher {path} is not an SB3 {algo.upper()} model ({type(e).__name__}: {first})") from None
     for kind in ("observation_space", "action_space"):
         mine, theirs = getattr(env, kind), getattr(model, kind)

@@ -35,13 +35,19 @@ if TYPE_CHECKING:
 CHUNK_STEPS = 32_768
 
 
+def check_is_env(env: Any) -> None:
+    """A TypeError that says how to make one when ``env`` is not a Gymnasium environment (an id,
+    a vectorised environment)."""
+    if not isinstance(env, gym.Env):
+        made = f"gymnasium.make({env!r})" if isinstance(env, str) else "gymnasium.make(ID)"
+        raise TypeError(f"env must be a gymnasium.Env (one environment: {made}), got {type(env).__name__}")
+
+
 def check_env(owner: TreeLearner | TreePolicy, env: gym.Env) -> None:
     """The environment's spaces must match the learner's or the policy's features and actions
     (a Box action space: the owner's action set must fit it)."""
     kind = "policy" if hasattr(owner, "to_dict") else "learner"
-    if not isinstance(env, gym.Env):
-        made = f"gymnasium.make({env!r})" if isinstance(env, str) else "gymnasium.make(ID)"
-        raise TypeError(f"env must be a gymnasium.Env (one environment: {made}), got {type(env).__name__}")
+    check_is_env(env)
     obs_space, act_space = env.observation_space, env.action_space
     if not isinstance(obs_space, gym.spaces.Box) or obs_space.shape != (owner.n_features,):
         raise ValueError(

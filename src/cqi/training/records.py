@@ -43,11 +43,12 @@ class Evaluation:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (NaN, when no episode ended, becomes None)."""
-        out = {k: v for k, v in asdict(self).items() if k != "episode_rewards"}
-        for k, v in out.items():
-            if isinstance(v, float) and math.isnan(v):
-                out[k] = None
-        return out
+        return {k: finite_or_none(v) for k, v in asdict(self).items() if k != "episode_rewards"}
+
+
+def finite_or_none(x: Any) -> Any:
+    """``x`` as a JSON record keeps it: None for NaN (a mean over no episodes; NaN is not JSON)."""
+    return None if isinstance(x, float) and math.isnan(x) else x
 
 
 class EpisodeTally:
